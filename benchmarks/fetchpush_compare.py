@@ -7,11 +7,15 @@ thread each, then prints and writes:
 - the episodes each script needed before its seed-mean success first reached `--threshold`;
 - the measured cost per env step and per update, the seconds per epoch split into rollout /
   update / eval, and the wall time the paper's budget (20 epochs, 13 blocks of 40 updates per
-  cycle) would need here, computed from those costs.
+  cycle) would need here, computed from those costs;
+- a reference row, "zero action": the success rate of sending zero actions (the arm holds still,
+  the block stays where it starts) on the very test goals each epoch's evaluation used. A script
+  whose row matches it has not yet learned to move the block to the goal.
 
-python benchmarks/fetchpush_compare.py --n-epochs 3 --out benchmarks/out/fetchpush_compare
+python benchmarks/fetchpush_compare.py --n-epochs 3 --n-update-blocks 4 --out benchmarks/out/fetchpush_compare
 """
 import csv
+import importlib.util
 import json
 import os
 import shutil
@@ -45,6 +49,8 @@ class Args:
     """runs at a time (one torch thread each)"""
     out: str = "benchmarks/out/fetchpush_compare"
     """folder for the runs, `summary.json` and `summary.md`"""
+    summarize_only: bool = False
+    """run nothing; rebuild `summary.json` and `summary.md` from the finished runs already in `--out`"""
 
 
 def read_rows(run_root):
@@ -53,11 +59,38 @@ def read_rows(run_root):
         return list(csv.DictReader(f))
 
 
+def zero_action_success(seed, n_epochs, n_test_rollouts=100):
+    """Test success per epoch of zero actions, on the test envs each script builds for `seed`
+    (gcqs.make_vec_env stream 1, 20 envs, evaluated after every epoch with nothing else drawn)."""
+    spec = importlib.util.spec_from_file_location("gcqs", ROOT / "gcqs.py")
+    gcqs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gcqs)
+    envs = gcqs.make_vec_env("FetchPush-v4", 20, seed, 1)
+    zero = np.zeros(envs.action_space.shape, np.float32)
+    per_epoch = []
+    for _ in range(n_epochs):
+        successes = []
+        while len(successes) < n_test_rollouts:
+            envs.reset()
+            for _ in range(50):
+                _, _, _, _, info = envs.step(zero)
+            successes.extend(np.asarray(info["is_success"], dtype=np.float64))
+        per_epoch.append(float(np.mean(successes[:n_test_rollouts])))
+    envs.close()
+    return per_epoch
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     out = Path(args.out).resolve()
     jobs = [(script, seed) for script in args.scripts for seed in args.seeds]  # the slowest script first
     running, done, start = [], [], time.time()
+    if args.summarize_only:
+        done = [(script, seed, out / f"{script}_seed{seed}") for script, seed in jobs]
+        missing = [str(cwd) for _, _, cwd in done if not (cwd / "runs").is_dir()]
+        if missing:
+            raise SystemExit(f"--summarize-only: no finished run in {', '.join(missing)}; run without the flag first")
+        jobs = []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     while jobs or running:
         while jobs and len(running) < args.parallel:
@@ -85,28 +118,44 @@ if __name__ == "__main__":
                 done.append((script, seed, cwd))
                 print(f"[{time.time() - start:6.0f}s] finished {script} seed {seed}", flush=True)
 
-    summary, lines = {"settings": vars(args), "wall_s": time.time() - start}, []
-    header = "| script | " + " | ".join(f"epoch {e + 1}" for e in range(args.n_epochs)) + \
+    rows = {(script, seed): read_rows(cwd) for script, seed, cwd in done}
+    n_epochs = {len(r) for r in rows.values()}
+    if len(n_epochs) != 1:
+        raise SystemExit(f"the runs in {out} have different numbers of epochs {sorted(n_epochs)}; rerun them alike")
+    (n_epochs,) = n_epochs
+    wall_s = time.time() - start
+    if args.summarize_only:  # keep the wall time of the run that made them
+        wall_s = json.loads((out / "summary.json").read_text())["wall_s"] if (out / "summary.json").exists() else None
+    summary, lines = {"settings": vars(args), "wall_s": wall_s}, []
+    header = "| script | " + " | ".join(f"epoch {e + 1}" for e in range(n_epochs)) + \
              f" | episodes to {args.threshold} | s/epoch (rollout / update / eval) | paper budget here |"
-    lines += [header, "|" + "---|" * (args.n_epochs + 4)]
+    lines += [header, "|" + "---|" * (n_epochs + 4)]
     for script in args.scripts:
-        runs = [read_rows(cwd) for s, _, cwd in done if s == script]
-        success = np.array([[float(r["success_rate"]) for r in rows] for rows in runs])  # (seeds, epochs)
+        seeds = sorted(seed for s, seed in rows if s == script)
+        runs = [rows[script, seed] for seed in seeds]
+        success = np.array([[float(r["success_rate"]) for r in run] for run in runs])  # (seeds, epochs)
         mean, std = success.mean(0), success.std(0)
         crossed = np.nonzero(mean >= args.threshold)[0]
         episodes_to = None if len(crossed) == 0 else int(runs[0][crossed[0]]["episodes"])
-        cost = {key: float(np.mean([float(r[key]) for rows in runs for r in rows]))
+        cost = {key: float(np.mean([float(r[key]) for run in runs for r in run]))
                 for key in ("rollout_s", "update_s", "eval_s")}
-        steps_per_epoch, updates_per_epoch = 20 * 50 * 50, 50 * 40 * args.n_update_blocks
-        per_step, per_update = cost["rollout_s"] / steps_per_epoch, cost["update_s"] / updates_per_epoch
-        paper_epoch = steps_per_epoch * per_step + 50 * 40 * 13 * per_update + cost["eval_s"]
-        summary[script] = {"success_mean": mean.tolist(), "success_std": std.tolist(), "success": success.tolist(),
-                           "episodes_to_threshold": episodes_to, "epoch_cost_s": cost, "s_per_env_step": per_step,
-                           "s_per_update": per_update, "paper_budget_s_per_seed": 20 * paper_epoch}
+        # costs from the runs' own counts (progress.csv holds cumulative env steps and updates)
+        per_step = float(np.mean([sum(float(r["rollout_s"]) for r in run) / int(run[-1]["env_steps"]) for run in runs]))
+        per_update = float(np.mean([sum(float(r["update_s"]) for r in run) / int(run[-1]["updates"]) for run in runs]))
+        paper_epoch = 20 * 50 * 50 * per_step + 50 * 40 * 13 * per_update + cost["eval_s"]
+        summary[script] = {"seeds": seeds, "success": success.tolist(), "success_mean": mean.tolist(),
+                           "success_std": std.tolist(), "episodes_to_threshold": episodes_to, "epoch_cost_s": cost,
+                           "s_per_env_step": per_step, "s_per_update": per_update,
+                           "paper_budget_s_per_seed": 20 * paper_epoch}
         cells = " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in zip(mean, std))
         reached = f"{episodes_to}" if episodes_to else f"not within {runs[0][-1]['episodes']}"
         lines.append(f"| {script} | {cells} | {reached} | {cost['rollout_s']:.0f} / {cost['update_s']:.0f} / "
                      f"{cost['eval_s']:.0f} | {20 * paper_epoch / 3600:.1f} h per seed |")
+    zero = np.array([zero_action_success(seed, n_epochs) for seed in args.seeds])  # (seeds, epochs)
+    summary["zero_action"] = {"seeds": list(args.seeds), "success": zero.tolist(),
+                              "success_mean": zero.mean(0).tolist(), "success_std": zero.std(0).tolist()}
+    cells = " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in zip(zero.mean(0), zero.std(0)))
+    lines.append(f"| zero action (reference) | {cells} | | | |")
     table = "\n".join(lines)
     print(table)
     out.mkdir(parents=True, exist_ok=True)

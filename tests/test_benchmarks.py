@@ -1,0 +1,46 @@
+"""The FetchPush comparison's zero-action reference scores the goals the scripts are tested on."""
+import importlib.util
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import RL_SCRIPTS, ROOT, load
+
+
+def load_compare():
+    spec = importlib.util.spec_from_file_location("fetchpush_compare", ROOT / "benchmarks" / "fetchpush_compare.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class ZeroActor(torch.nn.Module):
+    """Outputs 0 (tanh(0) for the Gaussian actors): the arm holds still."""
+
+    def __init__(self, act_dim, gaussian):
+        super().__init__()
+        self.act_dim, self.gaussian = act_dim, gaussian
+
+    def forward(self, x):
+        zeros = torch.zeros(x.shape[0], self.act_dim)
+        return (zeros, zeros) if self.gaussian else zeros
+
+
+@pytest.mark.parametrize("name", RL_SCRIPTS)
+def test_zero_action_reference_matches_each_scripts_evaluation(name):
+    """Per epoch, the reference equals the script's own evaluate_policy with a zero policy on its
+    test envs (seed 5, stream 1), so a script scoring the same has not moved the block."""
+    m, seed, n_epochs, n_test = load(name), 5, 2, 20
+    envs = m.make_vec_env("FetchPush-v4", n_test, seed, 1)
+    args = SimpleNamespace(n_test_rollouts=n_test, eval_stochastic=False, env_action_noise=0.0)
+    obs_norm, goal_norm = m.Normalizer(25), m.Normalizer(3)
+    actor = ZeroActor(4, gaussian=name == "gcqs")
+    rng = np.random.default_rng(0)
+    ours = [m.evaluate_policy(envs, 50, actor, obs_norm, goal_norm, args, rng, "cpu")[0] for _ in range(n_epochs)]
+    envs.close()
+    reference = load_compare().zero_action_success(seed, n_epochs, n_test_rollouts=n_test)
+    assert reference == ours
+    # 20 episodes x 2 epochs: FetchPush goals start within 5 cm of the block in about 1 in 10
+    assert 0.0 <= np.mean(reference) <= 0.3
