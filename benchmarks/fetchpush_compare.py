@@ -126,7 +126,9 @@ if __name__ == "__main__":
     wall_s = time.time() - start
     if args.summarize_only:  # keep the wall time of the run that made them
         wall_s = json.loads((out / "summary.json").read_text())["wall_s"] if (out / "summary.json").exists() else None
-    summary, lines = {"settings": vars(args), "wall_s": wall_s}, []
+    blocks = {int(r[0]["updates"]) // (50 * 40) for r in rows.values()}  # the settings the runs had
+    summary, lines = {"settings": {**vars(args), "n_epochs": n_epochs, "n_update_blocks": sorted(blocks)},
+                      "wall_s": wall_s}, []
     header = "| script | " + " | ".join(f"epoch {e + 1}" for e in range(n_epochs)) + \
              f" | episodes to {args.threshold} | s/epoch (rollout / update / eval) | paper budget here |"
     lines += [header, "|" + "---|" * (n_epochs + 4)]

@@ -32,15 +32,21 @@ class ZeroActor(torch.nn.Module):
 def test_zero_action_reference_matches_each_scripts_evaluation(name):
     """Per epoch, the reference equals the script's own evaluate_policy with a zero policy on its
     test envs (seed 5, stream 1), so a script scoring the same has not moved the block."""
-    m, seed, n_epochs, n_test = load(name), 5, 2, 20
-    envs = m.make_vec_env("FetchPush-v4", n_test, seed, 1)
+    m, seed, n_epochs, n_test = load(name), 5, 3, 20
     args = SimpleNamespace(n_test_rollouts=n_test, eval_stochastic=False, env_action_noise=0.0)
     obs_norm, goal_norm = m.Normalizer(25), m.Normalizer(3)
     actor = ZeroActor(4, gaussian=name == "gcqs")
-    rng = np.random.default_rng(0)
-    ours = [m.evaluate_policy(envs, 50, actor, obs_norm, goal_norm, args, rng, "cpu")[0] for _ in range(n_epochs)]
-    envs.close()
+
+    def scripts_evaluation(stream):
+        envs = m.make_vec_env("FetchPush-v4", n_test, seed, stream)
+        rng = np.random.default_rng(0)
+        rates = [m.evaluate_policy(envs, 50, actor, obs_norm, goal_norm, args, rng, "cpu")[0] for _ in range(n_epochs)]
+        envs.close()
+        return rates
+
     reference = load_compare().zero_action_success(seed, n_epochs, n_test_rollouts=n_test)
-    assert reference == ours
-    # 20 episodes x 2 epochs: FetchPush goals start within 5 cm of the block in about 1 in 10
-    assert 0.0 <= np.mean(reference) <= 0.3
+    assert reference == scripts_evaluation(1)  # stream 1: the test envs
+    # the comparison has power: the train envs' goals (stream 0) score differently, and some
+    # test goals start within 5 cm of the block (about 1 in 12 over the benchmark's 900 episodes)
+    assert reference != scripts_evaluation(0)
+    assert np.mean(reference) > 0
