@@ -10,23 +10,216 @@ from conftest import load
 gcqs = load("gcqs")
 
 
-def test_sample_subgoals_all_and_fraction():
+def test_subgoal_times_all_and_fraction():
     rng = np.random.default_rng(0)
     B, n = 4000, 51
-    ag = np.broadcast_to(np.arange(n, dtype=np.float32)[None, :, None], (B, n, 3)).copy()
-    ag[:, :, 1] = np.arange(B)[:, None]  # second coordinate names the episode
-    assert gcqs.sample_subgoals(ag, 1.0, rng) is ag  # default: every achieved goal ag[0..T]
-    sub = gcqs.sample_subgoals(ag, 0.2, rng)
+    state = rng.bit_generator.state
+    np.testing.assert_array_equal(gcqs.subgoal_times(B, n, 1.0, rng), np.broadcast_to(np.arange(n), (B, n)))
+    assert rng.bit_generator.state == state  # the default draws nothing
+    idx = np.sort(gcqs.subgoal_times(B, n, 0.2, rng), axis=1)
     K = round(0.2 * n)
-    assert sub.shape == (B, K, 3)
-    assert np.all(sub[:, :, 1] == np.arange(B)[:, None])  # from the sample's own episode
-    idx = sub[:, :, 0].astype(int)
-    assert np.all(np.diff(idx, axis=1) > 0)  # distinct and in time order
-    # each index is chosen with probability K / n: within 5 standard errors
+    assert idx.shape == (B, K)
+    assert np.all(np.diff(idx, axis=1) > 0)  # distinct times
+    # each time is chosen with probability K / n: within 5 standard errors
     freq = np.bincount(idx.ravel(), minlength=n) / B
     p = K / n
     assert np.all(np.abs(freq - p) < 5 * math.sqrt(p * (1 - p) / B))
-    assert gcqs.sample_subgoals(ag, 1e-6, rng).shape == (B, 1, 3)  # at least one subgoal
+    assert gcqs.subgoal_times(B, n, 1e-6, rng).shape == (B, 1)  # at least one subgoal
+
+
+def test_merge_subgoals_names_components():
+    ag = np.zeros((3, 8, 3), np.float32)
+    ag[0] = np.arange(8)[:, None]  # all distinct
+    ag[1] = [[0, 0, 0]] * 3 + [[1, 0, 0]] * 2 + [[0, 0, 0]] * 3  # rests, moves, comes back
+    ag[2] = 0.5
+    ag[2, :, 0] += np.array([0, 4, -3, 9, 2, 0, 1, 7]) * 1e-7  # float32 jitter of a resting object
+    rep = gcqs.merge_subgoals(ag, 1e-6)
+    np.testing.assert_array_equal(rep[0], np.arange(8))
+    np.testing.assert_array_equal(rep[1], [0, 0, 0, 3, 3, 0, 0, 0])
+    np.testing.assert_array_equal(rep[2], np.zeros(8))
+    np.testing.assert_array_equal(gcqs.merge_subgoals(ag, 0.0)[2], [0, 1, 2, 3, 4, 0, 6, 7])  # bit-equal only
+    # on random walks: a name is an earlier (or the same) index, names itself, and lies within tol
+    rng = np.random.default_rng(1)
+    walk = np.cumsum(rng.normal(0, 1e-6, (50, 51, 3)) * (rng.random((50, 51, 1)) < 0.3), axis=1)
+    rep = gcqs.merge_subgoals(walk, 2e-6)
+    e = np.arange(50)[:, None]
+    assert np.all(rep <= np.arange(51)) and np.all(rep[e, rep] == rep)
+    assert np.all(np.abs(walk - walk[e, rep]).max(-1) <= 2e-6)
+    assert 1 < np.mean([len(np.unique(r)) for r in rep]) < 51
+
+
+def test_distinct_subgoals_counts():
+    names = np.array([[0, 0, 3, 0, 3], [1, 2, 4, 7, 9], [5, 5, 5, 5, 5]])
+    row_sample, row_t, log_w = gcqs.distinct_subgoals(names)
+    np.testing.assert_array_equal(row_sample, [0, 0, 1, 1, 1, 1, 1, 2])
+    np.testing.assert_array_equal(row_t, [0, 3, 1, 2, 4, 7, 9, 5])
+    np.testing.assert_allclose(np.exp(log_w), [3 / 5, 2 / 5, 1 / 5, 1 / 5, 1 / 5, 1 / 5, 1 / 5, 1.0], rtol=1e-6)
+
+
+def test_buffer_names_subgoals_once_and_restores_old_checkpoints():
+    ag = prior_case("mixed", B=12, n=51)
+    episodes = {"obs": np.zeros((12, 51, 5), np.float32), "ag": ag, "g": np.zeros((12, 50, 3), np.float32),
+                "actions": np.zeros((12, 50, 2), np.float32)}
+    buffer = gcqs.ReplayBuffer(10 * 50, 50, 5, 3, 2, merge_tol=1e-6)
+    buffer.store(episodes)  # 12 into a ring of 10
+    np.testing.assert_array_equal(buffer.episodes()["sg_rep"], gcqs.merge_subgoals(buffer.episodes()["ag"], 1e-6))
+    state = buffer.state_dict()
+    del state["data"]["sg_rep"]  # a checkpoint written before sub-goal names were stored
+    restored = gcqs.ReplayBuffer(10 * 50, 50, 5, 3, 2, merge_tol=1e-6)
+    restored.load_state_dict(state)
+    np.testing.assert_array_equal(restored.data["sg_rep"], buffer.data["sg_rep"])
+
+
+def test_segment_logsumexp_by_hand():
+    values = torch.tensor([0.0, math.log(3.0), -1000.0, 2.0, -2.0, 5.0], requires_grad=True)
+    segment = torch.tensor([0, 0, 1, 2, 2, 0])
+    got = gcqs.segment_logsumexp(values, segment, 3)
+    expected = [math.log(1 + 3 + math.exp(5.0)), -1000.0, math.log(math.exp(2.0) + math.exp(-2.0))]
+    torch.testing.assert_close(got, torch.tensor(expected), rtol=1e-6, atol=1e-6)  # -1000: a single term
+    got.sum().backward()  # gradient = softmax within each segment
+    grad = [1 / (4 + math.exp(5)), 3 / (4 + math.exp(5)), 1.0, 1 / (1 + math.exp(-4)), 1 / (1 + math.exp(4)),
+            math.exp(5) / (4 + math.exp(5))]
+    torch.testing.assert_close(values.grad, torch.tensor(grad), rtol=1e-5, atol=1e-7)
+
+
+def plain_prior_log_prob(u, actor_target, obs, subgoals):
+    """Eq. (14) as written, the reference: log (1/K) sum_k N(u; mu(s, sg_k), sigma(s, sg_k)) over
+    all K subgoals in float32, one forward. u: (B, A), obs: (B, obs_dim), subgoals: (B, K, goal_dim)."""
+    B, K = subgoals.shape[:2]
+    with torch.no_grad():
+        prior_mu, prior_log_std = actor_target(torch.cat([obs.unsqueeze(1).expand(B, K, -1), subgoals], -1))
+    log_probs = gcqs.gaussian_log_prob(u.unsqueeze(1), prior_mu, prior_log_std)  # (B, K)
+    return torch.logsumexp(log_probs, dim=1) - math.log(K)
+
+
+def fast_prior_log_prob(u, actor_target, obs, ep_ag, ep_rep, times, dtype, chunk_rows):
+    """The script's path: merged components, ragged rows, chunked forward in `dtype`."""
+    row_sample, row_t, log_w = gcqs.distinct_subgoals(np.take_along_axis(ep_rep, times, axis=1))
+    row_sample = torch.as_tensor(row_sample)
+    sg = torch.as_tensor(ep_ag[row_sample.numpy(), row_t])
+    mu, log_std = gcqs.prior_forward(actor_target, torch.cat([obs[row_sample], sg], -1), dtype, chunk_rows)
+    return gcqs.prior_log_prob(u, mu, log_std, row_sample, torch.as_tensor(log_w)), (mu, log_std, row_sample)
+
+
+def prior_case(kind, B=300, n=51, seed=0):
+    """Episodes' achieved goals (B, n, 3), already normalised: random (no repeats), a resting
+    object (many exact repeats) or a mix, with some episodes that have no repeats at all."""
+    rng = np.random.default_rng(seed)
+    ag = rng.normal(0, 1, (B, n, 3)).astype(np.float32)
+    if kind in ("repeats", "mixed"):
+        moves = rng.random((B, n)) < (0.05 if kind == "repeats" else 0.5)
+        moves[:, 0] = True
+        hold = np.maximum.accumulate(np.where(moves, np.arange(n), 0), axis=1)  # last move so far
+        ag = np.take_along_axis(ag, hold[..., None], axis=1)
+        ag[:5] = rng.normal(0, 1, (5, n, 3))  # episodes with no repeats among them
+    return ag
+
+
+@pytest.mark.parametrize("kind", ["random", "repeats", "mixed"])
+@pytest.mark.parametrize("fraction", [1.0, 0.3])
+def test_merged_chunked_prior_equals_plain_float32(kind, fraction):
+    torch.manual_seed(4)
+    ag = prior_case(kind)
+    B, n = ag.shape[:2]
+    rep = gcqs.merge_subgoals(ag, 1e-6)
+    if kind == "random":
+        assert np.all(rep == np.arange(n))
+    if kind == "repeats":
+        assert np.mean(rep == np.arange(n)) < 0.1  # most goals repeat an earlier one
+    assert np.all(rep[:5] == np.arange(n))
+    actor = gcqs.Actor(25, 3, 4)
+    obs, u = torch.randn(B, 25), torch.randn(B, 4)
+    times = gcqs.subgoal_times(B, n, fraction, np.random.default_rng(5))
+    expected = plain_prior_log_prob(u, actor, obs, torch.as_tensor(np.take_along_axis(ag, times[..., None], 1)))
+    got, (_, _, row_sample) = fast_prior_log_prob(u, actor, obs, ag, rep, times, torch.float32, chunk_rows=500)
+    assert len(row_sample) > 500  # more than one chunk
+    assert (got - expected).abs().max().item() <= 1e-5 * max(1.0, expected.abs().max().item())
+
+
+def bf16_output_error_sd(actor, x):
+    """Standard deviation of the bf16 forward's output error, per row and output, by the
+    probabilistic rounding-error model (Higham & Mary 2019): bf16 rounds the inputs, weights,
+    biases and every layer's output, each rounding an independent relative error uniform on
+    [-u, u] (u = 2^-8, variance u^2/3), products accumulate in float32 (negligible here). For
+    h_l = relu(W h_{l-1} + b): var e_l <= W^2 var e_{l-1} + u^2/3 (W^2 h_{l-1}^2 + b^2 + h_l^2),
+    relu being 1-Lipschitz. A worst-case bound grows with |W| summed over 256 inputs per layer
+    and says nothing after four layers; independent roundings add in quadrature instead."""
+    v = 2.0**-16 / 3
+    h = x.double()
+    var = v * h**2
+    layers = [m for m in actor.net if isinstance(m, torch.nn.Linear)]
+    for layer in layers:
+        W2, b = layer.weight.double() ** 2, layer.bias.double()
+        h_new = torch.relu(h @ layer.weight.double().T + b)
+        var = var @ W2.T + v * (h**2 @ W2.T + b**2 + h_new**2)
+        h = h_new
+    sds = []
+    for head in (actor.mu, actor.log_std):
+        W2, b = head.weight.double() ** 2, head.bias.double()
+        out = h @ head.weight.double().T + b
+        sds.append(torch.sqrt(var @ W2.T + v * (h**2 @ W2.T + b**2 + out**2)))
+    return sds  # clamp of log_std is 1-Lipschitz
+
+
+def test_bf16_prior_within_derived_bound_and_kl_close_to_float32():
+    """The bf16 prior log-density differs from float32 by no more than its components' bf16
+    errors allow. Per output, the error is within 6 standard deviations of the rounding model
+    (`bf16_output_error_sd`). For one component, |d log N| is then at most the change of
+    sum_a (-z^2/2 - log sigma), z = (u - mu)/sigma, with |d mu| <= e_mu and |d log sigma| <= e_s;
+    and a log-sum-exp over components with weights p_j = softmax moves by at most
+    log sum_j p_j exp(|d l_j|)."""
+    if not any(getattr(torch.cpu, c, lambda: False)() for c in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")):
+        pytest.skip("no native bf16 on this CPU (the script then uses float32 by default)")
+    torch.manual_seed(6)
+    ag = prior_case("mixed")
+    B, n = ag.shape[:2]
+    rep = gcqs.merge_subgoals(ag, 1e-6)
+    actor = gcqs.Actor(25, 3, 4)
+    with torch.no_grad():  # a trained-looking policy: smaller, varied sigmas
+        actor.log_std.bias.add_(-1.5)
+    obs, times = torch.randn(B, 25), gcqs.subgoal_times(B, n, 1.0, None)
+    mu_q, log_std_q = actor(torch.cat([obs, torch.randn(B, 3)], -1))
+    u = (mu_q + log_std_q.exp() * torch.randn(B, 4)).detach()
+    f32, (mu32, ls32, row_sample) = fast_prior_log_prob(u, actor, obs, ag, rep, times, torch.float32, 4096)
+    bf16, (mu16, ls16, _) = fast_prior_log_prob(u, actor, obs, ag, rep, times, torch.bfloat16, 4096)
+    row_t = gcqs.distinct_subgoals(np.take_along_axis(rep, times, axis=1))[1]
+    x = torch.cat([obs[row_sample], torch.as_tensor(ag[row_sample.numpy(), row_t])], -1)
+    sd_mu, sd_s = bf16_output_error_sd(actor, x)
+    e_mu, e_s = 6 * sd_mu, 6 * sd_s
+    assert torch.all((mu16 - mu32).abs().double() <= e_mu) and torch.all((ls16 - ls32).abs().double() <= e_s)
+    assert (mu16 - mu32).abs().double().max() > 0.5 * sd_mu.median()  # the model is not vacuous
+    # per component: worst change of the Gaussian log-density within those bounds
+    dist, sigma = (u[row_sample] - mu32).abs().double(), ls32.double().exp()
+    z = dist / sigma
+    z_hi = (dist + e_mu) / (sigma * torch.exp(-e_s))
+    z_lo = torch.clamp(dist - e_mu, min=0) / (sigma * torch.exp(e_s))
+    change = (0.5 * torch.maximum(z_hi**2 - z**2, z**2 - z_lo**2) + e_s).sum(-1)  # (R,)
+    log_w = fast_log_w(rep, times).double()
+    terms = gcqs.gaussian_log_prob(u[row_sample], mu32, ls32).double() + log_w  # (R,)
+    bound = gcqs.segment_logsumexp(terms + change, row_sample, B) - gcqs.segment_logsumexp(terms, row_sample, B)
+    diff = (bf16 - f32).abs().double()
+    assert torch.all(diff <= bound + 1e-5), (diff - bound).max()
+    assert diff.max() > 0 and bound.median() < 0.5  # bf16 really ran; the tolerance is well under a nat
+    # the KL estimate of Eq. (15) on the same batch, and its gradient, agree with float32's
+    kl32 = gcqs.gaussian_log_prob(u, mu_q, log_std_q) - f32
+    kl16 = gcqs.gaussian_log_prob(u, mu_q, log_std_q) - bf16
+    assert abs(kl16.mean() - kl32.mean()).item() < 2e-3  # nats; beta * this is far below the Q term
+    assert torch.quantile((kl16 - kl32).abs(), 0.99).item() < 0.05
+    grads = []
+    for dtype in (torch.float32, torch.bfloat16):  # d KL / d actor params through u = mu + sigma * eps
+        actor.zero_grad()
+        eps = torch.randn(B, 4, generator=torch.Generator().manual_seed(7))
+        mu_q, log_std_q = actor(torch.cat([obs, torch.randn(B, 3, generator=torch.Generator().manual_seed(8))], -1))
+        u = mu_q + log_std_q.exp() * eps
+        mu, log_std, _ = fast_prior_log_prob(u, actor, obs, ag, rep, times, dtype, 4096)[1]
+        gcqs.kl_estimate(u, mu_q, log_std_q, mu, log_std, row_sample, fast_log_w(rep, times)).mean().backward()
+        grads.append(torch.cat([p.grad.flatten() for p in actor.parameters()]))
+    cosine = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0).item()
+    assert cosine > 0.99, cosine
+
+
+def fast_log_w(rep, times):
+    return torch.as_tensor(gcqs.distinct_subgoals(np.take_along_axis(rep, times, axis=1))[2])
 
 
 def closed_form_kl(mu_p, std_p, mu_q, std_q):
@@ -40,8 +233,8 @@ def test_kl_estimate_matches_closed_form_with_one_component():
     mu, log_std = torch.tensor([0.3, -1.0, 0.0, 2.0]), torch.tensor([-0.5, 0.2, 0.0, -1.0])
     prior_mu, prior_log_std = torch.tensor([0.0, -0.5, 1.0, 1.5]), torch.tensor([0.0, 0.0, -0.3, -0.5])
     u = mu + log_std.exp() * torch.randn(n, A)
-    est = gcqs.kl_estimate(u, mu.expand(n, A), log_std.expand(n, A),
-                           prior_mu.expand(n, 1, A), prior_log_std.expand(n, 1, A)).double()
+    est = gcqs.kl_estimate(u, mu.expand(n, A), log_std.expand(n, A), prior_mu.expand(n, A),
+                           prior_log_std.expand(n, A), torch.arange(n), torch.zeros(n)).double()
     exact = closed_form_kl(mu, log_std.exp(), prior_mu, prior_log_std.exp()).item()
     se = est.std().item() / math.sqrt(n)
     assert abs(est.mean().item() - exact) < 5 * se, (est.mean().item(), exact, se)
@@ -52,14 +245,15 @@ def test_prior_log_prob_is_log_mixture_density():
     B, K, A = 64, 51, 4
     u = torch.randn(B, A)
     prior_mu, prior_log_std = torch.randn(B, K, A), 0.3 * torch.randn(B, K, A)
-    got = gcqs.prior_log_prob(u, prior_mu, prior_log_std)
+    rows = torch.arange(B).repeat_interleave(K)
+    got = gcqs.prior_log_prob(u, prior_mu.reshape(B * K, A), prior_log_std.reshape(B * K, A), rows,
+                              torch.full((B * K,), -math.log(K)))
     dens = torch.distributions.Normal(prior_mu.double(), prior_log_std.double().exp())
     expected = dens.log_prob(u.double().unsqueeze(1)).sum(-1).exp().mean(1).log()
     torch.testing.assert_close(got.double(), expected, rtol=1e-4, atol=1e-4)
-    # K copies of one component give that component's density
-    same = gcqs.prior_log_prob(u, prior_mu[:, :1].expand(B, K, A), prior_log_std[:, :1].expand(B, K, A))
-    torch.testing.assert_close(same, gcqs.gaussian_log_prob(u, prior_mu[:, 0], prior_log_std[:, 0]),
-                               rtol=1e-5, atol=1e-4)
+    # one component of weight 1 is that component's density
+    one = gcqs.prior_log_prob(u, prior_mu[:, 0], prior_log_std[:, 0], torch.arange(B), torch.zeros(B))
+    torch.testing.assert_close(one, gcqs.gaussian_log_prob(u, prior_mu[:, 0], prior_log_std[:, 0]))
 
 
 def test_twin_critic_one_pass_equals_separate_heads():
@@ -87,7 +281,9 @@ def make_update_inputs(B=64, K=51, seed=3):
     actor_t, critic_t = gcqs.Actor(10, 3, 4, 64), gcqs.Critic(10, 3, 4, 64)
     actor_t.load_state_dict(actor.state_dict()), critic_t.load_state_dict(critic.state_dict())
     opts = torch.optim.Adam(actor.parameters(), 1e-3), torch.optim.Adam(critic.parameters(), 1e-3)
-    return batch, torch.randn(B, K, 3), actor, actor_t, critic, critic_t, opts
+    subgoals = {"row_sample": torch.arange(B).repeat_interleave(K), "subgoal": torch.randn(B * K, 3),
+                "log_weight": torch.full((B * K,), -math.log(K))}
+    return batch, subgoals, actor, actor_t, critic, critic_t, opts
 
 
 @pytest.mark.parametrize("beta", [0.0, 0.2])

@@ -8,9 +8,14 @@ BUDGET = ["--env-id", "FetchReach-v4", "--n-epochs", "8", "--n-cycles", "5", "--
           "--batch-size", "256", "--n-test-rollouts", "20", "--seed", "3"]
 
 
-@pytest.mark.parametrize("script", RL_SCRIPTS)
-def test_fetch_reach_learns(script, tmp_path):
-    proc = run_script(script, BUDGET, tmp_path, timeout=180)
+CASES = [(script, []) for script in RL_SCRIPTS]
+if "gcqs" in RL_SCRIPTS:  # the prior in float32 too (the default is bfloat16 where the CPU has it)
+    CASES.append(("gcqs", ["--prior-dtype", "float32"]))
+
+
+@pytest.mark.parametrize("script, extra", CASES)
+def test_fetch_reach_learns(script, extra, tmp_path):
+    proc = run_script(script, BUDGET + extra, tmp_path, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     success = [float(r["success_rate"]) for r in read_progress(only_run_dir(tmp_path))]
     assert len(success) == 8
