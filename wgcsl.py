@@ -597,6 +597,19 @@ def write_progress(path, rows):
     os.replace(tmp, path)
 
 
+def time_estimate(rollout_s, update_s, n_updates, args, epochs_left):
+    """What one epoch and the rest of the run take at the speed of the first cycle; test episodes
+    are costed as rollouts of the same length."""
+    def words(seconds):
+        return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min" if seconds < 7200 else \
+            f"{seconds / 3600:.1f} h"
+
+    epoch_s = args.n_cycles * (rollout_s + update_s) + rollout_s / args.num_envs * args.n_test_rollouts
+    return (f"first cycle: {args.num_envs} episodes in {rollout_s:.1f} s, {n_updates} updates in {update_s:.1f} s; "
+            f"at this speed one epoch takes about {words(epoch_s)}, the {epochs_left} epoch(s) to go about "
+            f"{words(epoch_s * epochs_left)}")
+
+
 def show_progress(text, final=False):
     """In place on a terminal, plain lines otherwise."""
     if sys.stdout.isatty():
@@ -770,6 +783,8 @@ if __name__ == "__main__":
                     fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
                          f"checkpoint is {os.path.join(run_dir, 'checkpoint.pt')}.")
             update_s += time.time() - t0
+            if epoch == start_epoch and cycle == 0:
+                show_progress(time_estimate(rollout_s, update_s, n_updates, args, args.n_epochs - start_epoch), final=True)
             sps = int((global_step - epoch_start_step) / (time.time() - epoch_start))
             if not sys.stdout.isatty() and (cycle + 1) % max(1, args.n_cycles // 5) != 0:
                 continue

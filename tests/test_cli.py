@@ -53,6 +53,7 @@ def test_validate_args_rejects(script, field, value, needle, capsys):
 @pytest.mark.parametrize("field, value, needle", [
     ("beta", -0.5, ">= 0"), ("bc_coef", -1.0, ">= 0"), ("subgoal_fraction", 0.0, "(0, 1]"),
     ("subgoal_fraction", 1.5, "(0, 1]"), ("env_action_noise", -1.0, ">= 0"),
+    ("subgoal_merge_tol", -1e-6, ">= 0"), ("prior_chunk_rows", 0, "positive integer"),
 ])
 def test_validate_args_rejects_gcqs_only(field, value, needle, capsys):
     m = load("gcqs")
@@ -77,6 +78,7 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
     assert list((run_dir).glob("events.out.tfevents.*"))
     assert "epoch 2/2 | episodes 8" in proc.stdout
+    assert "first cycle: 2 episodes in" in proc.stdout and "the 2 epoch(s) to go about" in proc.stdout
 
     # checkpoint: loadable with weights_only=True, complete
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
@@ -158,3 +160,13 @@ def test_capture_video_headless(script, tmp_path):
     frames = imageio.imread(gif, index=None)
     assert frames.shape[0] == 50 and frames.shape[-1] == 3  # one frame per step of a T=50 episode
     assert frames.std() > 10  # a rendered scene, not a blank image
+
+
+@pytest.mark.parametrize("script", RL_SCRIPTS)
+def test_time_estimate_from_first_cycle(script):
+    m = load(script)
+    args = m.Args(n_cycles=50, num_envs=20, n_test_rollouts=100)
+    text = m.time_estimate(2.0, 3.0, 40, args, 20)  # epoch: 50 * (2 + 3) + 2 / 20 * 100 = 260 s
+    assert "20 episodes in 2.0 s, 40 updates in 3.0 s" in text
+    assert "one epoch takes about 4 min" in text and "the 20 epoch(s) to go about 87 min" in text
+    assert "about 2.9 h" in m.time_estimate(2.0, 3.0, 40, args, 40)
