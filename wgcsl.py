@@ -683,7 +683,8 @@ if __name__ == "__main__":
         success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
         writer.add_scalar("eval/success_rate", success_rate, ckpt.get("epoch", 0))
         if len(lengths):
-            writer.add_histogram("eval/successful_episode_length", lengths, ckpt.get("epoch", 0))
+            writer.add_histogram("eval/successful_episode_length", lengths, ckpt.get("epoch", 0),
+                                 bins=np.arange(0.5, T + 1.5))
         with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
             f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
                     f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
@@ -820,9 +821,9 @@ if __name__ == "__main__":
             writer.add_scalar(f"time/{key}", row[key], step)
         offsets = np.repeat(np.arange(1, T + 1), offset_counts[1:])  # GCQS paper, Fig. 2: relabel offsets used
         if len(offsets):
-            writer.add_histogram("relabel/offset", offsets, step)
+            writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
         if len(lengths):  # GCQS paper, Fig. 6: lengths of successful test episodes
-            writer.add_histogram("eval/successful_episode_length", lengths, step)
+            writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
         show_progress(f"epoch {epoch + 1}/{args.n_epochs} | episodes {episodes_seen} | env_steps {global_step} | "
                       f"success_rate {success_rate:.3f} | wall {row['wall_s']:.0f}s (rollout {rollout_s:.0f}s, "
                       f"update {update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
