@@ -51,6 +51,9 @@ class Args:
     """working folder of the runs (checkpoints live here, outside git)"""
     results: str = "benchmarks/results/fetchpush"
     """where each finished run's progress.csv, TensorBoard events and manifest are kept"""
+    snapshot: bool = False
+    """run nothing: copy the runs in progress under `--out` to `--results` as they stand, marked
+    `"complete": false` (a later call without the flag resumes them from `--out` if it is still there)"""
 
 
 def machine():
@@ -67,6 +70,21 @@ def n_rows(path):
         return 0
     with open(path) as f:
         return len(list(csv.DictReader(f)))
+
+
+def keep(cwd, dest):
+    """Copy a run's progress.csv and TensorBoard events from its working folder; its wall time."""
+    (run_dir,) = (cwd / "runs").iterdir()
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy(run_dir / "progress.csv", dest / "progress.csv")
+    events = sorted(run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
+    for old in dest.glob("events*.tfevents"):
+        old.unlink()
+    for i, path in enumerate(events):  # one file per (re)start of the run
+        shutil.copy(path, dest / (f"events{i}.tfevents" if i else "events.tfevents"))
+    with open(run_dir / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    return float(rows[-1]["wall_s"]) if rows else 0.0
 
 
 def result_dir(args, script, seed, device_tag=""):
@@ -89,6 +107,25 @@ if __name__ == "__main__":
         device_tag = "_" + torch.cuda.get_device_name(0).replace(" ", "-")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    if args.snapshot:
+        for script in args.scripts:
+            for seed in args.seeds:
+                cwd = Path(args.out).resolve() / f"blocks{args.n_update_blocks}{device_tag}" / f"{script}_seed{seed}"
+                dest = result_dir(args, script, seed, device_tag)
+                if not (cwd / "runs").is_dir() or n_rows(dest / "progress.csv") >= args.n_epochs:
+                    continue
+                wall_s = keep(cwd, dest)
+                done = n_rows(dest / "progress.csv")
+                started = json.loads((cwd / "started.json").read_text()) if (cwd / "started.json").exists() else \
+                    {"commit": commit, "commit_note": "HEAD at the snapshot (the run predates started.json)"}
+                (dest / "manifest.json").write_text(json.dumps({
+                    "script": script, "seed": seed, "env_id": "FetchPush-v4", "n_epochs": args.n_epochs,
+                    "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
+                    "epochs_done": done, "complete": False, **started, "torch_threads": args.threads,
+                    "device": device_tag.lstrip("_") or "cpu", "machine": machine(), "wall_s": wall_s,
+                    "snapshot": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, indent=2) + "\n")
+                print(f"{script} seed {seed}: {done} of {args.n_epochs} epochs kept in {dest} (in progress)")
+        raise SystemExit(0)
     for script in args.scripts:
         for seed in args.seeds:
             dest = result_dir(args, script, seed, device_tag)
@@ -112,22 +149,16 @@ if __name__ == "__main__":
             while pause.exists():  # a file that holds the next run back (e.g. while a timing needs both cores)
                 time.sleep(10)
             dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", f"{script}.py"], cwd=ROOT).returncode != 0
+            (cwd / "started.json").write_text(json.dumps({
+                "command": " ".join(["OMP_NUM_THREADS=%d" % args.threads, "python", f"{script}.py"] + cmd[2:]),
+                "commit": commit, "uncommitted_changes": dirty}) + "\n")
             started = time.time()
             print(f"{script} seed {seed}: {' '.join(run_cmd)}", flush=True)
             with open(cwd / "stdout.txt", "a") as log:
                 code = subprocess.run(run_cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
             if code != 0:
                 raise SystemExit(f"{script} seed {seed} failed (exit {code}); see {cwd / 'stdout.txt'}")
-            (run_dir,) = (cwd / "runs").iterdir()
-            dest.mkdir(parents=True, exist_ok=True)
-            shutil.copy(run_dir / "progress.csv", dest / "progress.csv")
-            events = sorted(run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
-            for old in dest.glob("events*.tfevents"):
-                old.unlink()
-            for i, path in enumerate(events):  # one file per (re)start of the run
-                shutil.copy(path, dest / (f"events{i}.tfevents" if i else "events.tfevents"))
-            with open(run_dir / "progress.csv") as f:
-                wall_s = float(list(csv.DictReader(f))[-1]["wall_s"])
+            wall_s = keep(cwd, dest)
             manifest = {
                 "script": script, "seed": seed, "env_id": "FetchPush-v4", "n_epochs": args.n_epochs,
                 "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
@@ -135,7 +166,7 @@ if __name__ == "__main__":
                 "resumed": bool(checkpoints), "commit": commit, "uncommitted_changes": dirty,
                 "torch_threads": args.threads, "device": device_tag.lstrip("_") or "cpu", "machine": machine(),
                 "wall_s": wall_s, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "session_wall_s": round(time.time() - started, 1),
+                "session_wall_s": round(time.time() - started, 1), "complete": True,
             }
             (dest / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
             print(f"{script} seed {seed}: done in {wall_s:.0f} s, kept in {dest}", flush=True)
