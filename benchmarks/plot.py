@@ -10,7 +10,8 @@ the algorithm scripts write), and writes to `--out`:
 - `relabel_offsets.png`: the histogram of relabel offsets used in updates (Fig. 2);
 - `successful_lengths.png`: the lengths of successful test episodes at the last epoch (Fig. 6).
 The histograms come from each run's TensorBoard events. Missing or partial runs are named (on
-stdout and in the table) and the rest is still drawn.
+stdout and in the table) and the rest is still drawn: a script's curves and table row use its
+complete runs, or, where it has none, its partial ones up to their common length.
 
 python benchmarks/plot.py --results benchmarks/results/fetchpush --out benchmarks/figures
 """
@@ -293,10 +294,13 @@ def main(args):
     notes = check_expected(runs, args) if not args.runs else []
     for note in notes:
         print(note)
-    groups = {}
+    groups, wanted = {}, dict(item.split(":") for item in args.expected)
     for (protocol, script, seed), run in sorted(runs.items()):
         if run["rows"]:
             groups.setdefault((protocol, script), []).append(run)
+    for key, group in groups.items():  # complete runs only, where there are any (partial ones are named)
+        complete = [run for run in group if len(run["rows"]) >= int(wanted.get(key[0], 0))]
+        groups[key] = complete or group
     zero = None
     if args.zero_action:
         seeds = sorted({seed for (_, _, seed) in runs})

@@ -18,8 +18,9 @@ CURVES = {
     ("blocks1", "gcqs", 1): [0.1, 0.2, 0.5, 0.7],
     ("blocks1", "gcqs", 2): [0.1, 0.4, 0.3, 0.5],  # mean 0.1, 0.3, 0.4, 0.6
     ("blocks1", "ddpg_her", 1): [0.0, 0.1, 0.2, 0.5],
-    ("blocks1", "ddpg_her", 2): [0.1, 0.1, 0.2],  # partial: 3 of 4 epochs; common mean 0.05, 0.1, 0.2
+    ("blocks1", "ddpg_her", 2): [0.1, 0.1, 0.2],  # partial (3 of 4 epochs): named, left out of the mean
     ("blocks13", "gcqs", 1): [0.2, 0.9],
+    ("blocks13", "ddpg_her", 1): [0.1],  # partial, but the script's only run: drawn as it is
 }
 
 
@@ -59,12 +60,13 @@ def test_threshold_table_and_missing_runs(tmp_path, capsys):
     assert (n, epochs) == (2, 4)
     assert reached == {0.3: 2000, 0.45: 4000, 0.6: 4000}
     assert per_seed == {0.3: [3000, 2000], 0.45: [3000, 4000], 0.6: [4000, None]}
-    # ddpg_her: common epochs 3, mean 0.05, 0.1, 0.2: never reaches 0.3
-    assert rows["blocks1", "ddpg_her"][:3] == (2, 3, {0.3: None, 0.45: None, 0.6: None})
+    # ddpg_her: only the complete seed 1, 0.0, 0.1, 0.2, 0.5: 0.3 and 0.45 at epoch 4, never 0.6
+    assert rows["blocks1", "ddpg_her"][:3] == (1, 4, {0.3: 4000, 0.45: 4000, 0.6: None})
     assert rows["blocks13", "gcqs"][2] == {0.3: 2000, 0.45: 2000, 0.6: 2000}
+    assert rows["blocks13", "ddpg_her"][:3] == (1, 1, {0.3: None, 0.45: None, 0.6: None})
     out = capsys.readouterr().out
     for line in ["partial: blocks1/ddpg_her_seed2 has 3 of 4 epochs", "missing: blocks1/wgcsl_seed1",
-                 "missing: blocks1/wgcsl_seed2", "missing: blocks13/gcqs_seed2", "missing: blocks13/ddpg_her_seed1"]:
+                 "missing: blocks1/wgcsl_seed2", "missing: blocks13/gcqs_seed2", "partial: blocks13/ddpg_her_seed1 has 1 of 2 epochs"]:
         assert line in out and line in notes
     assert "missing: blocks13/wgcsl" not in out  # the 13-block protocol runs gcqs and ddpg_her only
     md = (tmp_path / "fig" / "episodes_to_threshold.md").read_text()
