@@ -102,15 +102,16 @@ class Args:
     subgoal_merge_tol: float = 1e-6
     """achieved goals of one episode within this max-abs distance (raw goal units, metres for Fetch)
     are one mixture component of the prior, weighted by their count. A resting object's stored
-    position jitters by float32 rounding (~1e-8 m at 1 m); 1e-6 m merges that and nothing a
+    position jitters by float32 rounding (steps of 2e-9 to 3e-7 m seen here); 1e-6 m merges that and nothing a
     policy can tell apart (Fetch success radius 0.05 m). 0: merge bit-identical goals only"""
     prior_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     """dtype of the prior's target-actor forward, Eq. (14) (the density itself is float32). auto:
     bfloat16 where torch reports native support (a CUDA GPU with bf16, or a CPU with AVX512-BF16 /
-    AMX), float32 elsewhere; measured here 3-6x faster than float32 (README, "Speed")"""
+    AMX), float32 elsewhere; on 52,224 rows in 4096-row chunks, 40 ms against 134 ms in float32
+    with one thread here (AVX512-BF16 + AMX)"""
     prior_chunk_rows: int = 4096
-    """rows per chunk of the prior's forward: chunks that stay in cache ran 2-3x faster here than
-    one forward over every (sample, subgoal) row"""
+    """rows per chunk of the prior's forward: 52,224 rows in one float32 forward took 254 ms
+    with one thread here, in 4096-row chunks 134 ms"""
     random_eps: float = 0.3
     """probability of a uniform random action during collection"""
     noise_eps: float = 0.2
