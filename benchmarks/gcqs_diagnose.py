@@ -7,6 +7,11 @@ from its own replay buffer the way training draws it, reports:
   and action dimension: the gradient of beta * KL (to the subgoal prior of Eq. 14) and of -Q; and
   how far mu(s, g) sits from the prior's components, in units of the prior's sigma;
 - for ddpg_her, the gradient of -Q and of the action-L2 term on the actor's output;
+- for wgcsl, |pi(s, g)| at relabelled and at desired goals, and on a policy minibatch (every goal relabelled, as training draws it): the advantage,
+  the weight and the share above the BAW percentile, split by whether the object moves between t
+  and the relabelled goal's step (`moving`) or not (`static`), and the share of the total policy
+  weight that the moving samples carry; and Q at (s, pi(s, g'), g') against the value the
+  relabelled reward implies when the object stays put (1 / (1 - gamma), 0 / 1 rewards);
 - the share of stored episodes in which the object moved (achieved goal at T vs 0 by more than
   `--moved-tol`), overall, in the first and in the last 1000 episodes.
 
@@ -26,12 +31,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import ddpg_her  # noqa: E402
 import gcqs  # noqa: E402
+import wgcsl  # noqa: E402
 
 
 @dataclass
 class Args:
     checkpoint: tyro.conf.Positional[str]
-    """a `checkpoint.pt` of gcqs.py or ddpg_her.py (it holds the replay buffer)"""
+    """a `checkpoint.pt` of gcqs.py, ddpg_her.py or wgcsl.py (it holds the replay buffer)"""
     batch_size: int = 1024
     """transitions drawn from the buffer (relabelled as in training)"""
     moved_tol: float = 0.01
@@ -60,11 +66,11 @@ def diagnose(ckpt, args):
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     act_dim = env.action_space.shape[0]
     env.close()
-    module = gcqs if script == "gcqs" else ddpg_her
+    module = {"gcqs": gcqs, "ddpg_her": ddpg_her, "wgcsl": wgcsl}[script]
     if script == "gcqs":
         buffer = gcqs.ReplayBuffer(run_args["buffer_size"], T, obs_dim, goal_dim, act_dim, run_args["subgoal_merge_tol"])
     else:
-        buffer = ddpg_her.ReplayBuffer(run_args["buffer_size"], T, obs_dim, goal_dim, act_dim)
+        buffer = module.ReplayBuffer(run_args["buffer_size"], T, obs_dim, goal_dim, act_dim)
     buffer.load_state_dict(ckpt["buffer"])
     obs_norm, goal_norm = module.Normalizer(obs_dim), module.Normalizer(goal_dim)
     obs_norm.load_state_dict(ckpt["obs_norm"])
@@ -83,6 +89,8 @@ def diagnose(ckpt, args):
               "object_moved": {"all": float(moved.mean()), "first_1000": float(moved[:1000].mean()),
                                "last_1000": float(moved[-1000:].mean())}}
 
+    if script == "wgcsl":
+        return report | diagnose_wgcsl(data, actor, critic, obs_norm, goal_norm, compute_reward, run_args, ckpt, args, rng)
     sample = module.relabel_future(data, args.batch_size, run_args["relabel_ratio"], compute_reward, rng)
     obs = torch.as_tensor(obs_norm.normalize(sample["obs"]))
     goal = torch.as_tensor(goal_norm.normalize(sample["goal"]))
@@ -147,10 +155,53 @@ def diagnose(ckpt, args):
     return report
 
 
+def diagnose_wgcsl(data, actor, critic, obs_norm, goal_norm, compute_reward, run_args, ckpt, args, rng):
+    """The WGCSL weights on a policy minibatch, as wgcsl.update computes them, by moving / static."""
+    sample = wgcsl.relabel_future(data, args.batch_size, 1.0, compute_reward, rng)
+    obs = torch.as_tensor(obs_norm.normalize(sample["obs"]))
+    obs_next = torch.as_tensor(obs_norm.normalize(sample["obs_next"]))
+    goal = torch.as_tensor(goal_norm.normalize(sample["goal"]))
+    reward = torch.as_tensor(sample["reward"] + 1.0)  # 0 / 1, as wgcsl.update gets it
+    x, x_next = torch.cat([obs, goal], -1), torch.cat([obs_next, goal], -1)
+    advantage = wgcsl.compute_advantage(x, x_next, reward, actor, critic, run_args["gamma"])
+    queue = wgcsl.AdvantageQueue(run_args["baw_delta"], run_args["baw_max"])
+    queue.load_state_dict(ckpt["adv_queue"])
+    threshold = float(np.percentile(queue.values[: queue.size], queue.percentile))
+    weights = wgcsl.wgcsl_weights(advantage, torch.as_tensor(sample["offset"]), run_args["gamma"], threshold,
+                                  run_args["adv_clip"], run_args["discount_weight"], run_args["adv_weight"],
+                                  run_args["baw"])
+    ag_t = data["ag"][sample["ep"], sample["t"]]
+    moving = np.abs(sample["goal"] - ag_t).max(-1) > args.moved_tol
+    desired = torch.as_tensor(goal_norm.normalize(sample["desired_goal"]))
+    with torch.no_grad():
+        value = critic(x, actor(x))
+        abs_action_desired = actor(torch.cat([obs, desired], -1)).abs()
+    report = {"buffer_abs_action": float(np.abs(sample["action"]).mean()),
+              "relabelled_goal": {"abs_action": quantiles(actor(x).detach().abs())},
+              "desired_goal": {"abs_action": quantiles(abs_action_desired)},
+              "policy_batch": {
+        "moving_share": float(moving.mean()),
+        "reward_one_share": float((sample["reward"] + 1.0).mean()),
+        "baw_percentile": queue.percentile, "baw_threshold": threshold,
+        "moving_share_of_total_weight": float(weights[torch.as_tensor(moving)].sum() / weights.sum()),
+        "value_max_for_a_goal_already_held": 1.0 / (1.0 - run_args["gamma"]),
+    }}
+    for name, mask in (("moving", moving), ("static", ~moving)):
+        m = torch.as_tensor(mask)
+        if not mask.any():
+            report[name] = None
+            continue
+        report[name] = {"n": int(mask.sum()), "reward_one_share": float((sample["reward"][mask] + 1.0).mean()),
+                        "advantage": quantiles(advantage[m]), "weight": quantiles(weights[m]),
+                        "above_baw_threshold": float((advantage[m] >= threshold).float().mean()),
+                        "value": quantiles(value[m])}
+    return report
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     if not Path(args.checkpoint).is_file():
-        raise SystemExit(f"{args.checkpoint}: no such file; give a checkpoint.pt of gcqs.py or ddpg_her.py")
+        raise SystemExit(f"{args.checkpoint}: no such file; give a checkpoint.pt of gcqs.py, ddpg_her.py or wgcsl.py")
     torch.set_num_threads(1)
     try:
         ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
@@ -158,8 +209,8 @@ if __name__ == "__main__":
         raise SystemExit(f"{args.checkpoint}: not a readable torch checkpoint ({type(e).__name__})")
     if not isinstance(ckpt, dict):
         ckpt = {}
-    if ckpt.get("script") not in ("gcqs", "ddpg_her") or "buffer" not in ckpt:
-        raise SystemExit(f"{args.checkpoint}: not a training checkpoint of gcqs.py or ddpg_her.py "
+    if ckpt.get("script") not in ("gcqs", "ddpg_her", "wgcsl") or "buffer" not in ckpt:
+        raise SystemExit(f"{args.checkpoint}: not a training checkpoint of gcqs.py, ddpg_her.py or wgcsl.py "
                          f"(script {ckpt.get('script')!r}); best_model.pt holds no buffer")
     report = diagnose(ckpt, args)
     text = json.dumps(report, indent=2)
