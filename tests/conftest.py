@@ -42,3 +42,11 @@ def only_run_dir(cwd):
     runs = sorted((Path(cwd) / "runs").iterdir())
     assert len(runs) == 1, runs
     return runs[0]
+
+
+def run_torchrun(path, args, cwd, nproc=2, timeout=300, env=None):
+    """`torchrun --standalone --nproc-per-node nproc path args` (an algorithm script or a test helper)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
+               str(path), *map(str, args)]
+    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
