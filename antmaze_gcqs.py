@@ -63,9 +63,11 @@ import difflib
 import math
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
+from datetime import timedelta
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -73,6 +75,7 @@ import gymnasium_robotics
 import imageio
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 from gymnasium_robotics.envs.maze import maps
 import tyro
@@ -117,14 +120,17 @@ class Args:
     """collect/update cycles per epoch (Table 1)"""
     num_envs: int = 2
     """episodes collected per cycle, in parallel envs (Table 1: 2 rollouts per worker; gcqs.py's
-    20 would make a cycle 20 x T steps for the same 40 updates, 10x fewer updates per step than Fetch)"""
+    20 would make a cycle 20 x T steps for the same 40 updates, 10x fewer updates per step than Fetch).
+    Under torchrun, per worker: a cycle collects WORLD_SIZE x num_envs episodes; Table 1's 16 workers
+    x 2 rollouts is `torchrun --nproc-per-node 16 antmaze_gcqs.py --batch-size 256`"""
     n_batches: int = 40
     """gradient updates in one block; the target networks take a Polyak step after each block"""
     n_update_blocks: int = 1
     """blocks of `n_batches` updates per cycle (gcqs.py's flag; its GPU form repeats blocks)"""
     batch_size: int = 1024
     """minibatch size of one update (Table 1: 256 per worker with 16 workers; the single-process
-    code the paper builds on uses 1024)"""
+    code the paper builds on uses 1024). Under torchrun, per worker: each samples its own buffer and
+    the summed gradient covers WORLD_SIZE x batch_size samples"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (Table 1), stored as buffer_size // T whole episodes:
     160 MiB with 29-value observations at any T (2000 episodes of 500 steps or 1000 of 1000),
@@ -188,6 +194,16 @@ class Args:
     `--cuda` come from this command line)"""
     evaluate: Optional[str] = None
     """path of a saved model or checkpoint: run the test episodes with it, log, train nothing"""
+    dist_backend: Literal["auto", "gloo", "nccl"] = "auto"
+    """under torchrun, the torch.distributed backend. auto: nccl with `--cuda` where this worker sees
+    a GPU (one per LOCAL_RANK), gloo otherwise; every worker must pick the same"""
+    dist_timeout_s: float = 600.0
+    """under torchrun, seconds a worker waits at the rendezvous or a collective before it stops with
+    an error (a dead worker's closed sockets are usually reported at once; rank 0 must save a
+    checkpoint within this time while the others wait)"""
+    sync_check_every: int = 100
+    """under torchrun, every this many updates check that all workers hold identical parameters and
+    stop if not (as baselines' MpiAdam checks every 100 steps); 0: only before each checkpoint"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,14 +333,16 @@ def make_env(maze, T, contact_forces, render=False):
     return thunk
 
 
-def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False):
+def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False, rank=0):
     """`n` envs stepped in lockstep; no autoreset, so every episode is exactly T steps. Env seeds
-    come from SeedSequence([seed, stream]): no two seeds or streams (0 train, 1 test) share one."""
+    come from SeedSequence([seed, stream, rank]): no two seeds, streams (0 train, 1 test) or
+    torchrun ranks share one. Rank 0 (and a plain run) uses SeedSequence([seed, stream])."""
     envs = gym.vector.SyncVectorEnv(
         [make_env(maze, T, contact_forces, render_first and i == 0) for i in range(n)],
         autoreset_mode=gym.vector.AutoresetMode.DISABLED,
     )
-    envs.reset(seed=[int(s) for s in np.random.SeedSequence([seed, stream]).generate_state(n)])
+    key = [seed, stream, rank] if rank > 0 else [seed, stream]
+    envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
 
 
@@ -358,9 +376,11 @@ class Normalizer:
 
     def update(self, x):
         x = np.clip(x, -self.clip_obs, self.clip_obs).reshape(-1, self.size).astype(np.float64)
-        self.sum += x.sum(0)
-        self.sumsq += (x**2).sum(0)
-        self.count += x.shape[0]
+        # this worker's sums, then their totals over all torchrun workers, so that all normalise alike
+        sum_, sumsq, count = sum_over_ranks(x.sum(0), (x**2).sum(0), x.shape[0])
+        self.sum += sum_
+        self.sumsq += sumsq
+        self.count += count
         self.mean = self.sum / self.count
         self.std = np.sqrt(np.maximum(self.eps**2, self.sumsq / self.count - self.mean**2))
 
@@ -622,6 +642,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     critic_loss = 0.5 * ((q - y) ** 2).mean(1).sum()
     critic_optimizer.zero_grad()
     critic_loss.backward()
+    all_reduce_grads(critic)
     critic_optimizer.step()
 
     critic.requires_grad_(False)  # actor steps need dQ/da only
@@ -632,6 +653,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     q_bc_loss = args.bc_coef * ((a_bc - batch["action"]) ** 2).mean() - critic(x, a_pi).min(0).values.mean()
     actor_optimizer.zero_grad()
     q_bc_loss.backward()
+    all_reduce_grads(actor)
     actor_optimizer.step()
 
     # Algorithm 1, line 13 / Eqs. (14)-(15): on the desired goal g, stay close to the subgoal prior
@@ -649,6 +671,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     kl_loss = (args.beta * kl - critic(x_g, torch.tanh(u)).min(0).values).mean()
     actor_optimizer.zero_grad()
     kl_loss.backward()
+    all_reduce_grads(actor)
     actor_optimizer.step()
     critic.requires_grad_(True)
 
@@ -782,10 +805,12 @@ def validate_args(args):
         value = getattr(args, name)
         if not value >= 0.0:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {value}.")
-    for name in ("actor_lr", "critic_lr", "success_radius"):
+    for name in ("actor_lr", "critic_lr", "dist_timeout_s", "success_radius"):
         value = getattr(args, name)
         if not value > 0.0:
             fail(f"--{name.replace('_', '-')} must be > 0, got {value}.")
+    if args.sync_check_every < 0:
+        fail(f"--sync-check-every must be >= 0 (0: only before each checkpoint), got {args.sync_check_every}.")
 
 
 def load_checkpoint(path, flag):
@@ -793,7 +818,7 @@ def load_checkpoint(path, flag):
     if not os.path.isfile(path):
         fail(f"{flag} {path!r}: no such file (expected a checkpoint.pt or best_model.pt written by {SCRIPT}.py).")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)  # mmap: every worker reads it
     except Exception as e:
         fail(f"{flag} {path!r} is not a readable checkpoint (truncated or not a torch file: {type(e).__name__}).")
     if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
@@ -850,6 +875,159 @@ def show_progress(text, final=False):
         print(text, flush=True)
 
 
+# ---------------------------------------------------------------------------------------------
+# Many workers under torchrun: the baselines' MPI scheme (one env set, buffer and exploration per
+# worker; parameters broadcast once, gradients summed, normaliser sums summed) on torch.distributed
+def init_distributed(args):
+    """Join torchrun's process group when it set RANK, WORLD_SIZE and LOCAL_RANK and return
+    (rank, world_size); a plain run starts no group and returns (0, 1). Ranks other than 0 print
+    nothing to stdout (their errors still go to stderr)."""
+    names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
+    found = [name in os.environ for name in names]
+    if not any(found):
+        return 0, 1
+    if not all(found):
+        fail(f"only some of torchrun's {', '.join(names)} are set: start the script with torchrun or plain python.")
+    if args.evaluate is not None:
+        fail("--evaluate runs in one process: start it with python, not torchrun.")
+    rank, world_size, local_rank = (int(os.environ[name]) for name in names)
+    backend = args.dist_backend
+    if backend == "auto":
+        backend = "nccl" if args.cuda and torch.cuda.device_count() > local_rank else "gloo"
+    if backend == "nccl":
+        if torch.cuda.device_count() <= local_rank:
+            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {torch.cuda.device_count()} "
+                 f"GPU(s); nccl needs one per worker (use --dist-backend gloo).")
+        torch.cuda.set_device(local_rank)
+    try:
+        dist.init_process_group(backend, timeout=timedelta(seconds=args.dist_timeout_s))
+    except Exception as e:
+        fail(f"rank {rank}: the rendezvous of {world_size} workers failed within --dist-timeout-s "
+             f"{args.dist_timeout_s:g} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}).")
+
+    def lost_worker(kind, error, trace):
+        if not isinstance(error, dist.DistError):
+            return sys.__excepthook__(kind, error, trace)
+        print(f"error: rank {rank}: lost contact with the other workers ({type(error).__name__}: "
+              f"{str(error).splitlines()[0] if str(error) else ''}); stopping. The last checkpoint.pt is intact.",
+              file=sys.stderr)
+        os._exit(2)
+
+    def stopped(signum, frame):  # torchrun ends every worker when one of them fails
+        fail(f"rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
+             f"the last checkpoint.pt is intact.")
+
+    sys.excepthook = lost_worker
+    signal.signal(signal.SIGTERM, stopped)
+    if rank > 0:
+        sys.stdout = open(os.devnull, "w")
+    return rank, world_size
+
+
+def rank_seed(seed, rank):
+    """This worker's seed of python, numpy and torch, from SeedSequence([seed, 2, rank]) (stream 2,
+    beside the envs' 0 and 1); rank 0 (and a plain run) keeps `seed` itself."""
+    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
+
+
+def distributed():
+    return dist.is_available() and dist.is_initialized()
+
+
+def backend_device():
+    """Where the collectives take tensors: the GPU for nccl, the CPU for gloo."""
+    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+
+
+def broadcast_parameters(*modules):
+    """Rank 0's parameters and buffers on every rank (the same initial networks everywhere)."""
+    if not distributed():
+        return
+    tensors = [t for module in modules for t in [*module.parameters(), *module.buffers()]]
+    flat = torch.cat([t.detach().flatten() for t in tensors]).to(backend_device())
+    dist.broadcast(flat, src=0)
+    with torch.no_grad():
+        for t, value in zip(tensors, flat.split([t.numel() for t in tensors])):
+            t.copy_(value.view_as(t))
+
+
+def all_reduce_grads(module):
+    """Sum each gradient over all ranks before the optimiser step, as the baselines' MPI Allreduce
+    (SUM); with Adam a sum and a mean differ only in eps. Nothing in a plain run."""
+    if not distributed():
+        return
+    grads = [p.grad for p in module.parameters() if p.grad is not None]
+    flat = torch.cat([g.flatten() for g in grads]).to(backend_device())
+    dist.all_reduce(flat)
+    for g, value in zip(grads, flat.split([g.numel() for g in grads])):
+        g.copy_(value.view_as(g))
+
+
+def sum_over_ranks(*values):
+    """Elementwise sums of numbers or float64 arrays over all ranks, in one collective; an int stays
+    an int. A plain run returns them unchanged."""
+    if not distributed():
+        return values
+    parts = [np.asarray(value, np.float64) for value in values]
+    flat = torch.from_numpy(np.concatenate([part.ravel() for part in parts])).to(backend_device())
+    dist.all_reduce(flat)
+    flat = flat.cpu().numpy()
+    sums, start = [], 0
+    for value, part in zip(values, parts):
+        total = flat[start: start + part.size].reshape(part.shape)
+        sums.append(int(round(float(total))) if isinstance(value, int) else total)
+        start += part.size
+    return tuple(sums)
+
+
+def mean_over_ranks(value):
+    """The mean of a number over all ranks (each rank's test success, over equal episode counts)."""
+    if not distributed():
+        return value
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size()
+
+
+def broadcast_object(obj):
+    """Rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)."""
+    if not distributed():
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def gather_rank_states(state):
+    """Rank 0 gets the list of every other rank's own state (buffer, RNG states), in rank order,
+    to store in its checkpoint; the other ranks get None. A plain run has no other ranks: []."""
+    if not distributed():
+        return []
+    states = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
+    dist.gather_object(state, states, dst=0)
+    return states[1:] if states is not None else None
+
+
+def check_in_sync(modules, where):
+    """Drift check: every parameter must be bitwise equal on all ranks (elementwise min == max over
+    ranks, two collectives); stop every rank with a clear error if not."""
+    if not distributed():
+        return
+    flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()]).to(backend_device())
+    low, high = flat.clone(), flat.clone()
+    dist.all_reduce(low, dist.ReduceOp.MIN)
+    dist.all_reduce(high, dist.ReduceOp.MAX)
+    differ = int((low != high).sum())
+    if differ:
+        fail(f"rank {dist.get_rank()}: {differ} of {flat.numel()} parameters differ across the "
+             f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
+
+
+class SilentWriter:
+    """The TensorBoard writer of ranks other than 0: only rank 0 writes."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: None
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     args.maze = resolve_maze(args.maze)
@@ -857,12 +1035,19 @@ if __name__ == "__main__":
     ckpt = None
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
+    rank, world_size = init_distributed(args)  # (0, 1) in a plain run
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume, "--resume")
         keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
-                "resume": args.resume, "evaluate": None}
+                "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
+                "dist_timeout_s": args.dist_timeout_s}
         args = Args(**{**ckpt["args"], **keep})
         validate_args(args)
+        if ckpt.get("world_size", 1) != world_size:
+            saved = ckpt.get("world_size", 1)
+            how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
+            fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
+                 f"state; this run has {world_size}. Resume it with {how}.")
         if args.n_epochs <= ckpt["epoch"]:
             fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
     elif args.evaluate is not None:
@@ -878,18 +1063,21 @@ if __name__ == "__main__":
         run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
     else:
         tag = "eval" if args.evaluate is not None else args.exp_name
-        run_name = f"{env_name}__{tag}__{args.seed}__{int(time.time())}"
+        run_name = broadcast_object(f"{env_name}__{tag}__{args.seed}__{int(time.time())}")
         run_dir = os.path.join("runs", run_name)
-    os.makedirs(run_dir, exist_ok=True)
+    if rank == 0:  # only rank 0 writes
+        os.makedirs(run_dir, exist_ok=True)
+    args.capture_video = args.capture_video and rank == 0
     if args.capture_video:
         os.environ.setdefault("MUJOCO_GL", "egl")
         os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
 
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    seed = rank_seed(args.seed, rank)  # each worker explores on its own
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
 
@@ -897,7 +1085,7 @@ if __name__ == "__main__":
         return sparse_reward(achieved_goal, desired_goal, args.success_radius)
 
     eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
-                             args.capture_video)
+                             args.capture_video, rank)
     space = eval_envs.single_observation_space
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     act_dim = eval_envs.single_action_space.shape[0]
@@ -928,11 +1116,13 @@ if __name__ == "__main__":
         writer.close()
         sys.exit(0)
 
-    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces)
+    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank)
     actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
     critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
     actor_target.load_state_dict(actor.state_dict())
     critic_target.load_state_dict(critic.state_dict())
+    networks = [actor, critic, actor_target, critic_target]  # what the drift check compares
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
     buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
@@ -942,26 +1132,29 @@ if __name__ == "__main__":
         for name, module in [("actor", actor), ("critic", critic), ("actor_target", actor_target),
                              ("critic_target", critic_target), ("actor_optimizer", actor_optimizer),
                              ("critic_optimizer", critic_optimizer), ("obs_norm", obs_norm),
-                             ("goal_norm", goal_norm), ("buffer", buffer)]:
+                             ("goal_norm", goal_norm)]:
             module.load_state_dict(ckpt[name])
-        random.setstate(ckpt["python_rng"])
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        if ckpt["cuda_rng"] and device.type == "cuda":
-            torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
-        set_env_rng_states(envs, ckpt["env_rng"])
-        set_env_rng_states(eval_envs, ckpt["eval_env_rng"])
+        own = ckpt if rank == 0 else ckpt["ranks"][rank - 1]  # this worker's buffer and RNG states
+        buffer.load_state_dict(own["buffer"])
+        random.setstate(own["python_rng"])
+        rng.bit_generator.state = own["numpy_rng"]
+        torch.set_rng_state(own["torch_rng"])
+        if own["cuda_rng"] and device.type == "cuda":
+            torch.cuda.set_rng_state_all(own["cuda_rng"])
+        set_env_rng_states(envs, own["env_rng"])
+        set_env_rng_states(eval_envs, own["eval_env_rng"])
         start_epoch, episodes_seen, global_step = ckpt["epoch"], ckpt["episodes"], ckpt["env_steps"]
         updates_done, best_success, elapsed, rows = ckpt["updates"], ckpt["best_success"], ckpt["wall_s"], ckpt["progress"]
         print(f"resuming {run_name} after epoch {start_epoch} (settings from the checkpoint)")
 
-    writer = SummaryWriter(run_dir, purge_step=start_epoch if ckpt is not None else None)
+    writer = SummaryWriter(run_dir, purge_step=start_epoch if ckpt is not None else None) if rank == 0 else SilentWriter()
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
     )
     progress_path = os.path.join(run_dir, "progress.csv")
-    write_progress(progress_path, rows)
+    if rank == 0:
+        write_progress(progress_path, rows)
     print(f"{SCRIPT} on {env_name}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, K={args.n_subgoals}, "
           f"buffer {buffer.capacity} episodes ({buffer.nbytes / 2**20:.0f} MiB), device {device}, "
           f"prior {str(prior_dtype).replace('torch.', '')}, output {run_dir}")
@@ -983,8 +1176,8 @@ if __name__ == "__main__":
             distinct += int((stored == np.arange(T + 1)).sum())  # components of the new episodes
             train_successes.extend(stats["success"])
             train_closest.extend(stats["min_distance"])
-            episodes_seen += args.num_envs
-            global_step += args.num_envs * T
+            episodes_seen += args.num_envs * world_size  # every worker collected as many
+            global_step += args.num_envs * T * world_size
             # normalisers from a relabelled sample of the new episodes
             sample = relabel_future(episodes, args.num_envs * T, args.relabel_ratio, compute_reward, rng)
             obs_norm.update(sample["obs"])
@@ -1008,6 +1201,8 @@ if __name__ == "__main__":
                     for key, value in losses.items():
                         loss_sums[key] = loss_sums.get(key, 0.0) + value
                     n_updates += 1
+                    if args.sync_check_every and (updates_done + n_updates) % args.sync_check_every == 0:
+                        check_in_sync(networks, f"after update {updates_done + n_updates}")
                 # Algorithm 1, line 14: soft update of the target networks
                 soft_update(actor_target, actor, args.polyak)
                 soft_update(critic_target, critic, args.polyak)
@@ -1029,14 +1224,15 @@ if __name__ == "__main__":
         t0 = time.time()
         frames = [] if args.capture_video else None
         result, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+        result = {key: mean_over_ranks(value) for key, value in result.items()}
         eval_s = time.time() - t0
         if frames:
             imageio.mimsave(os.path.join(run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=50, loop=0)
 
         means = {key: float(value) / n_updates for key, value in loss_sums.items()}
         row = {"epoch": epoch + 1, "episodes": episodes_seen, "env_steps": global_step, "updates": updates_done,
-               **result, "train_success_rate": float(np.mean(train_successes)),
-               "train_min_distance": float(np.mean(train_closest)), **means,
+               **result, "train_success_rate": mean_over_ranks(float(np.mean(train_successes))),
+               "train_min_distance": mean_over_ranks(float(np.mean(train_closest))), **means,
                "distinct_subgoals": round(distinct / (args.n_cycles * args.num_envs), 3),
                "prior_rows": round(prior_rows / n_updates, 1),
                "wall_s": round(time.time() - start_time, 2), "rollout_s": round(rollout_s, 2),
@@ -1071,6 +1267,13 @@ if __name__ == "__main__":
                       f"update {update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
 
         if args.save_model:
+            check_in_sync(networks, f"before saving epoch {epoch + 1}")
+            own = {"buffer": buffer.state_dict(), "python_rng": random.getstate(),
+                   "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                   "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else [],
+                   "env_rng": env_rng_states(envs), "eval_env_rng": env_rng_states(eval_envs)}  # this worker's own state
+            others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
+        if args.save_model and rank == 0:
             state = {"script": SCRIPT, "args": asdict(args), "run_name": run_name, "epoch": epoch + 1,
                      "actor": actor.state_dict(), "obs_norm": obs_norm.state_dict(),
                      "goal_norm": goal_norm.state_dict(), "success_rate": result["success_rate"]}
@@ -1080,17 +1283,17 @@ if __name__ == "__main__":
             state.update({
                 "critic": critic.state_dict(), "actor_target": actor_target.state_dict(),
                 "critic_target": critic_target.state_dict(), "actor_optimizer": actor_optimizer.state_dict(),
-                "critic_optimizer": critic_optimizer.state_dict(), "buffer": buffer.state_dict(),
-                "python_rng": random.getstate(), "numpy_rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else [], "env_rng": env_rng_states(envs),
-                "eval_env_rng": env_rng_states(eval_envs), "episodes": episodes_seen, "env_steps": global_step,
+                "critic_optimizer": critic_optimizer.state_dict(),
+                **own, "world_size": world_size, "ranks": others, "episodes": episodes_seen, "env_steps": global_step,
                 "updates": updates_done, "best_success": best_success, "wall_s": time.time() - start_time,
                 "progress": rows,
             })
             save_atomic(state, os.path.join(run_dir, "checkpoint.pt"))
-        write_progress(progress_path, rows)
+        if rank == 0:
+            write_progress(progress_path, rows)
 
     envs.close()
     eval_envs.close()
     writer.close()
+    if distributed():
+        dist.destroy_process_group()
