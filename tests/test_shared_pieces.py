@@ -142,3 +142,58 @@ def test_env_seeds_do_not_overlap(script):
     again = m.make_vec_env("FetchReach-v4", 20, 1, 0)
     assert {tuple(np.round(g, 6)) for g in again.reset()[0]["desired_goal"]} == goals[0]
     again.close()
+
+
+# The torch.distributed pieces (torchrun) are the same code in every script.
+DISTRIBUTED_PIECES = ["init_distributed", "rank_seed", "distributed", "backend_device", "broadcast_parameters",
+                      "all_reduce_grads", "sum_over_ranks", "mean_over_ranks", "broadcast_object",
+                      "gather_rank_states", "check_in_sync", "SilentWriter"]
+
+
+def top_level_source(name):
+    import ast
+
+    from conftest import ROOT
+
+    source = (ROOT / f"{name}.py").read_text()
+    return {node.name: ast.get_source_segment(source, node) for node in ast.parse(source).body
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+
+
+@pytest.mark.parametrize("script", TWIN_SCRIPTS)
+def test_distributed_pieces_are_twins(script):
+    ours, theirs = top_level_source(script), top_level_source("gcqs")
+    for name in DISTRIBUTED_PIECES:
+        assert ours[name] == theirs[name], name
+    m, gcqs = load(script), load("gcqs")
+    for field in ("dist_backend", "dist_timeout_s", "sync_check_every"):
+        assert getattr(m.Args(), field) == getattr(gcqs.Args(), field), field
+
+
+@pytest.mark.parametrize("script", TWIN_SCRIPTS)
+def test_plain_run_starts_no_process_group(script, monkeypatch):
+    m = load(script)
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    assert m.init_distributed(m.Args()) == (0, 1) and not m.distributed()
+    assert m.rank_seed(7, 0) == 7
+    x = np.arange(6.0).reshape(2, 3)
+    assert m.sum_over_ranks(x, 5) == (x, 5) and m.mean_over_ranks(0.25) == 0.25
+    assert m.broadcast_object("run") == "run" and m.gather_rank_states({"a": 1}) == []
+    net = torch.nn.Linear(2, 2)
+    net(torch.ones(1, 2)).sum().backward()
+    grad = net.weight.grad.clone()
+    m.all_reduce_grads(net)
+    m.broadcast_parameters(net)
+    m.check_in_sync([net], "here")
+    assert torch.equal(net.weight.grad, grad)
+
+
+@pytest.mark.parametrize("script", TWIN_SCRIPTS)
+def test_only_some_torchrun_variables_is_a_clear_error(script, monkeypatch, capsys):
+    m = load(script)
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    with pytest.raises(SystemExit) as exc:
+        m.init_distributed(m.Args())
+    assert exc.value.code == 2 and "only some of torchrun's" in capsys.readouterr().err
