@@ -12,6 +12,10 @@ from its own replay buffer the way training draws it, reports:
   and the relabelled goal's step (`moving`) or not (`static`), and the share of the total policy
   weight that the moving samples carry; and Q at (s, pi(s, g'), g') against the value the
   relabelled reward implies when the object stays put (1 / (1 - gamma), 0 / 1 rewards);
+- with `--test-episodes N`, N deterministic test episodes (the scripts' test env stream): success
+  by push distance |g - object start| and by gripper-to-object start distance, and for the
+  failures the share in which the object moved, the closest the gripper came to the object and
+  how far the gripper went;
 - the share of stored episodes in which the object moved (achieved goal at T vs 0 by more than
   `--moved-tol`), overall, in the first and in the last 1000 episodes.
 
@@ -44,6 +48,8 @@ class Args:
     """an episode moved its object when its achieved goal changed by more than this (metres)"""
     seed: int = 0
     """seed of the minibatch draw and of the sampled actions"""
+    test_episodes: int = 0
+    """if > 0, also run this many deterministic test episodes and break their success down"""
     out: Optional[str] = None
     """also write the figures to this JSON file"""
 
@@ -52,6 +58,51 @@ def quantiles(x):
     x = x.detach().flatten().float()
     return {"mean": x.mean().item(), "median": x.median().item(), "p10": x.quantile(0.1).item(),
             "p90": x.quantile(0.9).item()}
+
+
+def bins_of(values, success, edges):
+    """Success rate per bin [lo, hi) of `values` (metres)."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        k = (values >= lo) & (values < hi)
+        out.append({"from": lo, "to": hi, "n": int(k.sum()), "success_rate": float(success[k].mean()) if k.any() else None})
+    return out
+
+
+def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
+    """Deterministic test episodes (`module.rollout` without exploration), their success split by
+    push distance and by the gripper's start distance to the object, and what the failures did."""
+    run = module.Args(**run_args)
+    envs = module.make_vec_env(module.resolve_env_id(run.env_id), 20, run.seed, 1)
+    T = envs.envs[0].spec.max_episode_steps
+    rng = np.random.default_rng(args.seed)
+    success, start, end, goal, gripper = [], [], [], [], []
+    for _ in range(-(-args.test_episodes // 20)):
+        episodes, s, _ = module.rollout(envs, T, actor, obs_norm, goal_norm, run, rng, torch.device("cpu"), False)
+        success.append(s), start.append(episodes["ag"][:, 0]), end.append(episodes["ag"][:, -1])
+        goal.append(episodes["g"][:, 0]), gripper.append(episodes["obs"][:, :, :3])  # grip_pos: obs[:3]
+    envs.close()
+    n = args.test_episodes
+    success, start, end = np.concatenate(success)[:n], np.concatenate(start)[:n], np.concatenate(end)[:n]
+    goal, gripper = np.concatenate(goal)[:n], np.concatenate(gripper)[:n]  # gripper: (n, T+1, 3)
+    push = np.linalg.norm(goal - start, axis=-1)
+    reach = np.linalg.norm(gripper[:, 0] - start, axis=-1)
+    closest = np.linalg.norm(gripper - start[:, None], axis=-1).min(1)
+    fail = success == 0
+    edges = [0.0, 0.05, 0.1, 0.15, 1.0]
+    report = {"n": n, "success_rate": float(success.mean()),
+              "by_push_distance": bins_of(push, success, edges),
+              "by_gripper_to_object_distance": bins_of(reach, success, edges)}
+    if fail.any():
+        report["failures"] = {
+            "n": int(fail.sum()),
+            "object_moved": float((np.abs(end - start).max(-1) > args.moved_tol)[fail].mean()),
+            "closest_gripper_to_object_median": float(np.median(closest[fail])),
+            "gripper_start_to_object_median": float(np.median(reach[fail])),
+            "gripper_travel_median": float(np.median(np.linalg.norm(gripper[fail, -1] - gripper[fail, 0], axis=-1))),
+        }
+    report["successes_closest_gripper_to_object_median"] = float(np.median(closest[~fail])) if (~fail).any() else None
+    return report
 
 
 def diagnose(ckpt, args):
@@ -88,6 +139,8 @@ def diagnose(ckpt, args):
               "success_rate": ckpt.get("success_rate"),
               "object_moved": {"all": float(moved.mean()), "first_1000": float(moved[:1000].mean()),
                                "last_1000": float(moved[-1000:].mean())}}
+    if args.test_episodes > 0:
+        report["test_episodes"] = test_breakdown(module, run_args, actor, obs_norm, goal_norm, args)
 
     if script == "wgcsl":
         return report | diagnose_wgcsl(data, actor, critic, obs_norm, goal_norm, compute_reward, run_args, ckpt, args, rng)
