@@ -11,7 +11,8 @@ Where this script differs from the paper's text or its public code:
   the policy's sigma to 0 and with it lets the KL of Eq. (15) pin the policy to the prior: on
   FetchPush that form does not learn here (README, "Results").
 - The public code feeds the raw (un-normalised) desired goal and subgoals to the networks in the
-  subgoal step (Eqs. 14-15) while every other input is normalised. Here they are normalised too.
+  subgoal step (Eqs. 14-15) while every other input is normalised. Here they are normalised too;
+  `--step2-raw-goals` restores the public code's inputs.
 - The public code evaluates with a sampled action; here test episodes use the mean action
   tanh(mu) unless `--eval-stochastic`.
 - The public code repeats the block of `n_batches` updates 13 times per cycle on a GPU and once on
@@ -114,6 +115,12 @@ class Args:
     Q about 10:1 and holds the policy at g to the prior. FetchPush-v4, one block, seed 1: with
     sample success stayed at the zero-action level for 20 epochs; with mean it passed 0.45 after
     9,000 episodes (README, "Results")"""
+    step2_raw_goals: bool = False
+    """feed the desired goal g and the subgoals to the networks un-normalised in step 2 (Eqs. 14-15),
+    as the public code does (observations stay normalised). A defect, kept to test whether the
+    paper's curves depend on it: Fetch goals spread about 0.1 m around (1.3, 0.75, 0.42) m, so
+    un-normalised every g and subgoal reads as nearly the same normalised goal, and the KL and Q of
+    step 2 act at that one goal instead of the episode's own"""
     subgoal_fraction: float = 1.0
     """fraction of the episode's T+1 achieved goals used as subgoals in the prior, Eq. (14) (D.1)"""
     subgoal_merge_tol: float = 1e-6
@@ -1023,14 +1030,16 @@ if __name__ == "__main__":
                         "obs": obs_norm.normalize(sample["obs"]),
                         "obs_next": obs_norm.normalize(sample["obs_next"]),
                         "goal": goal_norm.normalize(sample["goal"]),
-                        "desired_goal": goal_norm.normalize(sample["desired_goal"]),
+                        "desired_goal": sample["desired_goal"] if args.step2_raw_goals
+                        else goal_norm.normalize(sample["desired_goal"]),
                         "action": sample["action"],
                         "reward": sample["reward"],
                     }
                     batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
+                    subgoal = data["ag"][sample["ep"][row_sample], row_t]
                     subgoals = {
                         "row_sample": torch.as_tensor(row_sample, device=device),
-                        "subgoal": torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]),
+                        "subgoal": torch.as_tensor(subgoal if args.step2_raw_goals else goal_norm.normalize(subgoal),
                                                    device=device),
                         "log_weight": torch.as_tensor(row_log_weight, device=device),
                     }

@@ -16,6 +16,12 @@ from its own replay buffer the way training draws it, reports:
   by push distance |g - object start| and by gripper-to-object start distance, and for the
   failures the share in which the object moved, the closest the gripper came to the object and
   how far the gripper went;
+- along the gripper-to-object direction, on buffer states where the gripper is away from the
+  object (> `--near` m) and the object away from the desired goal (> `--near` m), split by whether the
+  sample's episode moved its object: how fast the policy at g heads for the object; for gcqs, how
+  fast the subgoal prior heads for it and which way each force of step 2 pulls mu (the descent
+  directions of beta * KL and of -Q, averaged over `--noise-draws` draws of u); for ddpg_her, the
+  descent direction of -Q;
 - the share of stored episodes in which the object moved (achieved goal at T vs 0 by more than
   `--moved-tol`), overall, in the first and in the last 1000 episodes.
 
@@ -50,6 +56,12 @@ class Args:
     """seed of the minibatch draw and of the sampled actions"""
     test_episodes: int = 0
     """if > 0, also run this many deterministic test episodes and break their success down"""
+    near: float = 0.05
+    """the gripper is at the object, and the object at its goal, within this distance (metres)"""
+    noise_draws: int = 16
+    """draws of u ~ pi(.|s, g) averaged in the approach forces of step 2"""
+    beta: Optional[float] = None
+    """beta of the step-2 figures (default: the run's own; set it to see the KL a `--beta 0` run would feel)"""
     out: Optional[str] = None
     """also write the figures to this JSON file"""
 
@@ -105,6 +117,31 @@ def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
     return report
 
 
+def approach_mask(sample, moved_ep, near):
+    """Buffer states where the gripper must still reach the object: the gripper more than `near`
+    from the object and the object more than `near` from the desired goal. FetchPush observation:
+    obs[3:6] object position, obs[6:9] object minus gripper position. Returns the unit direction
+    gripper -> object (B, 3) and named masks."""
+    rel = sample["obs"][:, 6:9]
+    far = (np.linalg.norm(rel, axis=-1) > near) & (np.linalg.norm(sample["desired_goal"] - sample["obs"][:, 3:6], axis=-1) > near)
+    moved = moved_ep[sample["ep"]]
+    direction = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+    return direction, {"approach": far, "approach_object_moved_in_episode": far & moved,
+                       "approach_object_static_in_episode": far & ~moved}
+
+
+def along(vectors, direction, masks):
+    """Per mask: the component of vectors[:, :3] along `direction`, its median, its mean, the share
+    of samples in which it is positive, and its sum over the samples (one optimiser step's view)."""
+    v = (np.asarray(vectors)[:, :3] * direction).sum(-1)
+    out = {}
+    for name, m in masks.items():
+        out[name] = None if not m.any() else {
+            "n": int(m.sum()), "median": float(np.median(v[m])), "mean": float(v[m].mean()),
+            "positive_share": float((v[m] > 0).mean()), "sum": float(v[m].sum())}
+    return out
+
+
 def diagnose(ckpt, args):
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
@@ -150,7 +187,13 @@ def diagnose(ckpt, args):
     desired = torch.as_tensor(goal_norm.normalize(sample["desired_goal"]))
     report["buffer_abs_action"] = float(np.abs(sample["action"]).mean())
 
+    direction, masks = approach_mask(sample, moved, args.near)
     if script != "gcqs":
+        x = torch.cat([obs, desired], -1)
+        a = torch.tanh(actor.net(x)).detach().requires_grad_(True)
+        (dq,) = torch.autograd.grad(critic(x, a).sum(), a)  # descent direction of -Q
+        report["toward_object_at_desired_goal"] = {"policy_action": along(a.detach(), direction, masks),
+                                                   "neg_q_descent": along(dq, direction, masks)}
         for name, g in (("relabelled_goal", goal), ("desired_goal", desired)):
             x = torch.cat([obs, g], -1)
             pre = actor.net(x).detach().requires_grad_(True)
@@ -163,6 +206,7 @@ def diagnose(ckpt, args):
                             "grad_action_l2_wrt_action": quantiles(2 * run_args["action_l2"] * a.abs() / act_dim)}
         return report
 
+    beta = run_args["beta"] if args.beta is None else args.beta
     actor_target = gcqs.Actor(obs_dim, goal_dim, act_dim, run_args["hidden_dim"])
     actor_target.load_state_dict(ckpt["actor_target"])
     for name, g in (("relabelled_goal", goal), ("desired_goal", desired)):
@@ -186,11 +230,11 @@ def diagnose(ckpt, args):
                                                  torch.float32, run_args["prior_chunk_rows"])
     kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
     q = critic(x_g, torch.tanh(u)).min(0).values
-    g_kl_mu, g_kl_std = torch.autograd.grad((run_args["beta"] * kl).sum(), [mu, log_std], retain_graph=True)
+    g_kl_mu, g_kl_std = torch.autograd.grad((beta * kl).sum(), [mu, log_std], retain_graph=True)
     g_q_mu, g_q_std = torch.autograd.grad((-q).sum(), [mu, log_std])
     distance = ((mu.detach()[row_sample] - prior_mu) / prior_log_std.exp()).abs()
     report["step2_desired_goal"] = {
-        "beta": run_args["beta"],
+        "beta": beta,
         "kl": quantiles(kl),
         "q": quantiles(q),
         "grad_beta_kl_wrt_mu": quantiles(g_kl_mu.abs()),
@@ -204,6 +248,25 @@ def diagnose(ckpt, args):
         "prior_sigma": quantiles(prior_log_std.exp()),
         "policy_sigma": quantiles(log_std.exp()),
         "prior_components_per_sample": len(row_sample) / args.batch_size,
+    }
+
+    # which way each force of step 2 pulls mu along gripper -> object, averaged over noise draws
+    row_weight = torch.as_tensor(row_log_weight).exp()  # count / K, sums to 1 per sample
+    prior_action = torch.zeros_like(mu).index_add_(0, row_sample, torch.tanh(prior_mu) * row_weight[:, None])
+    kl_descent, q_descent = torch.zeros_like(mu), torch.zeros_like(mu)
+    for _ in range(args.noise_draws):
+        u = mu + log_std.exp() * torch.randn_like(mu)
+        kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
+        q = critic(x_g, torch.tanh(u)).min(0).values
+        (g_kl,) = torch.autograd.grad((beta * kl).sum(), mu)
+        (g_q,) = torch.autograd.grad((-q).sum(), mu)
+        kl_descent -= g_kl / args.noise_draws
+        q_descent -= g_q / args.noise_draws
+    report["toward_object_at_desired_goal"] = {
+        "policy_action": along(torch.tanh(mu).detach(), direction, masks),
+        "prior_action": along(prior_action, direction, masks),
+        "beta_kl_descent": along(kl_descent, direction, masks),
+        "neg_q_descent": along(q_descent, direction, masks),
     }
     return report
 

@@ -170,3 +170,17 @@ def test_time_estimate_from_first_cycle(script):
     assert "20 episodes in 2.0 s, 40 updates in 3.0 s" in text
     assert "one epoch takes about 4 min" in text and "the 20 epoch(s) to go about 87 min" in text
     assert "about 2.9 h" in m.time_estimate(2.0, 3.0, 40, args, 40)
+
+
+def test_step2_raw_goals_feeds_step_2_the_raw_goals(tmp_path):
+    """--step2-raw-goals (the public code's inputs to Eqs. 14-15) changes step 2 and so the run."""
+    rows = {}
+    for name, extra in (("normalised", []), ("raw", ["--step2-raw-goals"])):
+        cwd = tmp_path / name
+        cwd.mkdir()
+        proc = run_script("gcqs", [*TINY, "--n-epochs", "1", "--seed", "3", *extra], cwd, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        rows[name] = read_progress(only_run_dir(cwd))[-1]
+    assert np.isfinite(float(rows["raw"]["kl"])) and np.isfinite(float(rows["raw"]["kl_loss"]))
+    assert rows["raw"]["kl"] != rows["normalised"]["kl"]
+    assert rows["raw"]["kl_loss"] != rows["normalised"]["kl_loss"]
