@@ -215,7 +215,10 @@ def diagnose(ckpt, args):
         report[name] = {"log_std": quantiles(log_std), "abs_action": quantiles(torch.tanh(mu).abs())}
 
     # step 2 (Eq. 15) at the desired goal, as gcqs.update computes it, split into its two terms
-    x_g = torch.cat([obs, desired], -1)
+    # a `--step2-raw-goals` run's step 2 sees the un-normalised g and subgoals (the public code's inputs)
+    raw = run_args.get("step2_raw_goals", False)
+    to_input = (lambda goals: torch.as_tensor(goals)) if raw else (lambda goals: torch.as_tensor(goal_norm.normalize(goals)))
+    x_g = torch.cat([obs, to_input(sample["desired_goal"])], -1)
     with torch.no_grad():
         mu, log_std = actor(x_g)
     mu.requires_grad_(True)
@@ -225,7 +228,7 @@ def diagnose(ckpt, args):
     names = np.take_along_axis(data["sg_rep"][sample["ep"]], times, axis=1)
     row_sample, row_t, row_log_weight = gcqs.distinct_subgoals(names)
     row_sample = torch.as_tensor(row_sample)
-    subgoal = torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample.numpy()], row_t]))
+    subgoal = to_input(data["ag"][sample["ep"][row_sample.numpy()], row_t])
     prior_mu, prior_log_std = gcqs.prior_forward(actor_target, torch.cat([obs[row_sample], subgoal], -1),
                                                  torch.float32, run_args["prior_chunk_rows"])
     kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
@@ -235,6 +238,7 @@ def diagnose(ckpt, args):
     distance = ((mu.detach()[row_sample] - prior_mu) / prior_log_std.exp()).abs()
     report["step2_desired_goal"] = {
         "beta": beta,
+        "raw_goals": raw,
         "kl": quantiles(kl),
         "q": quantiles(q),
         "grad_beta_kl_wrt_mu": quantiles(g_kl_mu.abs()),
@@ -262,8 +266,10 @@ def diagnose(ckpt, args):
         (g_q,) = torch.autograd.grad((-q).sum(), mu)
         kl_descent -= g_kl / args.noise_draws
         q_descent -= g_q / args.noise_draws
+    with torch.no_grad():  # the policy as tests run it: at the normalised g
+        test_action = torch.tanh(actor(torch.cat([obs, desired], -1))[0])
     report["toward_object_at_desired_goal"] = {
-        "policy_action": along(torch.tanh(mu).detach(), direction, masks),
+        "policy_action": along(test_action, direction, masks),
         "prior_action": along(prior_action, direction, masks),
         "beta_kl_descent": along(kl_descent, direction, masks),
         "neg_q_descent": along(q_descent, direction, masks),

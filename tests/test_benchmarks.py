@@ -74,3 +74,32 @@ def test_fetchpush_runs_rejects_bad_flags_before_any_run(flags, message, tmp_pat
     assert result.returncode != 0
     assert message in result.stderr
     assert not (tmp_path / "out").exists() and not (tmp_path / "results").exists()
+
+
+def load_diagnose():
+    spec = importlib.util.spec_from_file_location("gcqs_diagnose", ROOT / "benchmarks" / "gcqs_diagnose.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_diagnose_approach_states_and_components_along_gripper_to_object():
+    """Hand-built FetchPush states: which need an approach, and the components along gripper -> object."""
+    d = load_diagnose()
+    obs = np.zeros((4, 25), np.float32)
+    obs[:, 3:6] = [1.3, 0.75, 0.42]                         # object position
+    obs[:, 6:9] = [[0.1, 0, 0], [0, 0.2, 0], [0.01, 0, 0], [0, 0, -0.3]]  # object - gripper
+    goal = np.array([[1.4, 0.75, 0.42], [1.3, 0.75, 0.42], [1.4, 0.75, 0.42], [1.3, 0.9, 0.42]], np.float32)
+    sample = {"obs": obs, "desired_goal": goal, "ep": np.array([0, 1, 0, 1])}
+    direction, masks = d.approach_mask(sample, np.array([True, False]), near=0.05)
+    # 0: far from the object, object far from goal; 1: object at its goal; 2: gripper at the object; 3: both far
+    assert masks["approach"].tolist() == [True, False, False, True]
+    assert masks["approach_object_moved_in_episode"].tolist() == [True, False, False, False]
+    assert masks["approach_object_static_in_episode"].tolist() == [False, False, False, True]
+    np.testing.assert_allclose(direction[3], [0, 0, -1], atol=1e-6)
+    actions = np.array([[0.5, 0.3, 0, 1], [1, 1, 1, 1], [1, 0, 0, 0], [0, 0, 0.25, -1]], np.float32)
+    out = d.along(actions, direction, masks)
+    # along: 0.5 for state 0 (toward +x), -0.25 for state 3 (the object is below, the action goes up)
+    assert out["approach"]["n"] == 2 and out["approach"]["sum"] == pytest.approx(0.25)
+    assert out["approach"]["positive_share"] == 0.5 and out["approach"]["median"] == pytest.approx(0.125)
+    assert out["approach_object_static_in_episode"]["mean"] == pytest.approx(-0.25)
