@@ -35,6 +35,7 @@ import random
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from datetime import timedelta
@@ -552,6 +553,7 @@ def init_distributed(args):
             fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {torch.cuda.device_count()} "
                  f"GPU(s); nccl needs one per worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
         dist.init_process_group(backend, timeout=timedelta(seconds=args.dist_timeout_s))
     except Exception as e:
@@ -559,19 +561,24 @@ def init_distributed(args):
              f"{args.dist_timeout_s:g} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}).")
 
     def lost_worker(kind, error, trace):
-        if not isinstance(error, dist.DistError):
+        # a peer that died shows as a DistError, or from gloo as a RuntimeError naming its transport
+        if not (isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error))):
             return sys.__excepthook__(kind, error, trace)
         print(f"error: rank {rank}: lost contact with the other workers ({type(error).__name__}: "
               f"{str(error).splitlines()[0] if str(error) else ''}); stopping. The last checkpoint.pt is intact.",
               file=sys.stderr)
         os._exit(2)
 
-    def stopped(signum, frame):  # torchrun ends every worker when one of them fails
-        fail(f"rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
-             f"the last checkpoint.pt is intact.")
+    def stopped():  # torchrun ends every worker with SIGTERM when one of them fails
+        signal.sigwait({signal.SIGTERM})
+        print(f"error: rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
+              f"the last checkpoint.pt is intact.", file=sys.stderr, flush=True)
+        os._exit(2)  # checkpoints are written to a temporary file and renamed: none is left half-written
 
     sys.excepthook = lost_worker
-    signal.signal(signal.SIGTERM, stopped)
+    # A Python signal handler would run only once the main thread leaves a blocking collective (a
+    # dead peer's may not return before torchrun's SIGKILL), so a thread waits for the signal instead
+    threading.Thread(target=stopped, daemon=True).start()
     if rank > 0:
         sys.stdout = open(os.devnull, "w")
     return rank, world_size

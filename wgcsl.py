@@ -20,7 +20,8 @@ Where this script differs from it:
   `n_batches`, `n_update_blocks`, `gamma` 0.98, `n_test_rollouts`), so the three scripts compare at
   equal settings; the public code's per-task `n_cycles` / `n_batches` and its gamma = 1 - 1/T (0.98
   for T=50, 0.99 for T=100) are not used. Its own learning rates (5e-4), polyak (0.9), per-task
-  batch size (512 / 128) and `baw_delta` (0.01 / 0.15) are the defaults here.
+  batch size (512 / 128) and `baw_delta` (0.01 / 0.15) are the defaults here, except on FetchPush:
+  batch 1024 and 50 epochs, the settings at which it was measured learning here.
 - The public code collects 20 uniformly random episodes before training (`random_init`); like
   gcqs.py, this script has no warm-up.
 - The normaliser floors the std at 0.01 (the baselines value all three scripts share); the public
@@ -40,6 +41,7 @@ import random
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass
 from datetime import timedelta
@@ -75,8 +77,11 @@ class Args:
 
     env_id: str = "FetchPush-v4"
     """the id of the environment (`FetchPush-v2`/`-v3` are accepted as aliases of `-v4`)"""
-    n_epochs: int = 20
-    """number of epochs (the GCQS paper: 20 for Fetch, 50 for Hand)"""
+    n_epochs: Optional[int] = None
+    """number of epochs. Default (None): 50 for FetchPush, 20 otherwise (the GCQS paper's length for
+    Fetch). At 20 epochs of the one-block protocol WGCSL stays at the zero-action level on
+    FetchPush here; at 50 (the length the baselines' single-process code runs FetchPush) it passed
+    0.45 after 39,000 episodes (README, "Results"). With `--resume`: the checkpoint's own"""
     n_cycles: int = 50
     """collect/update cycles per epoch"""
     num_envs: int = 20
@@ -89,8 +94,9 @@ class Args:
     """blocks of `n_batches` updates per cycle. 1 is the CPU form of the GCQS paper's code; its GPU
     runs did T*num_envs//(2*n_batches)+1 = 13 blocks for Fetch"""
     batch_size: Optional[int] = None
-    """minibatch size of one update. Default (None): WGCSL's per-task value, 512 for FetchPush,
-    FetchSlide, FetchPickAndPlace and HandReach, 128 otherwise (gcqs.py uses 1024). Under torchrun,
+    """minibatch size of one update. Default (None): 1024 for FetchPush (as gcqs.py and ddpg_her.py,
+    the batch at which it was measured learning here; WGCSL's code uses 512), else WGCSL's per-task
+    value, 512 for FetchSlide, FetchPickAndPlace and HandReach, 128 otherwise. Under torchrun,
     per worker: each samples its own buffer and the summed gradient covers WORLD_SIZE x batch_size samples"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (stored as whole episodes)"""
@@ -217,16 +223,19 @@ def set_env_rng_states(envs, states):
         env.unwrapped.np_random.bit_generator.state = state
 
 
-# The public code's per-task settings: (batch_size, baw_delta); other tasks get its fallback.
-TASK_DEFAULTS = {"FetchReach": (128, 0.15), "FetchPush": (512, 0.01), "FetchSlide": (512, 0.01),
-                 "FetchPickAndPlace": (512, 0.01), "HandReach": (512, 0.01)}
-FALLBACK_DEFAULTS = (128, 0.1)
+# Per-task settings: (batch_size, baw_delta, n_epochs). batch_size and baw_delta are the public
+# code's, except FetchPush's batch (1024, as measured here; the public code's is 512); n_epochs is
+# 50 for FetchPush, where 20 epochs at one block do not learn (README, "Results"). Other tasks get
+# the public code's fallback and 20 epochs.
+TASK_DEFAULTS = {"FetchReach": (128, 0.15, 20), "FetchPush": (1024, 0.01, 50), "FetchSlide": (512, 0.01, 20),
+                 "FetchPickAndPlace": (512, 0.01, 20), "HandReach": (512, 0.01, 20)}
+FALLBACK_DEFAULTS = (128, 0.1, 20)
 
 
 def resolve_task_defaults(args):
-    """Fill `batch_size` and `baw_delta` left at None with WGCSL's value for the task, with a notice."""
+    """Fill `batch_size`, `baw_delta` and `n_epochs` left at None with the task's value, with a notice."""
     task = args.env_id.split("-")[0].removesuffix("Dense")
-    batch_size, baw_delta = TASK_DEFAULTS.get(task, FALLBACK_DEFAULTS)
+    batch_size, baw_delta, n_epochs = TASK_DEFAULTS.get(task, FALLBACK_DEFAULTS)
     chosen = []
     if args.batch_size is None:
         args.batch_size = batch_size
@@ -234,8 +243,11 @@ def resolve_task_defaults(args):
     if args.baw_delta is None:
         args.baw_delta = baw_delta
         chosen.append(f"--baw-delta {baw_delta}")
+    if args.n_epochs is None:
+        args.n_epochs = n_epochs
+        chosen.append(f"--n-epochs {n_epochs}")
     if chosen:
-        print(f"notice: {' and '.join(chosen)}: WGCSL's default for {task if task in TASK_DEFAULTS else 'other tasks'}")
+        print(f"notice: {', '.join(chosen)}: the default for {task if task in TASK_DEFAULTS else 'other tasks'} (wgcsl.py --help)")
     return args
 
 
@@ -555,7 +567,7 @@ def fail(message):
 
 def validate_args(args):
     """Reject bad settings before any work: every message says what is wrong and what is right.
-    `batch_size` and `baw_delta` may be None (the per-task default, filled in later)."""
+    `batch_size`, `baw_delta` and `n_epochs` may be None (the per-task default, filled in later)."""
     for name in ("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size",
                  "buffer_size", "hidden_dim", "n_test_rollouts"):
         value = getattr(args, name)
@@ -666,6 +678,7 @@ def init_distributed(args):
             fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {torch.cuda.device_count()} "
                  f"GPU(s); nccl needs one per worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
         dist.init_process_group(backend, timeout=timedelta(seconds=args.dist_timeout_s))
     except Exception as e:
@@ -673,19 +686,24 @@ def init_distributed(args):
              f"{args.dist_timeout_s:g} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}).")
 
     def lost_worker(kind, error, trace):
-        if not isinstance(error, dist.DistError):
+        # a peer that died shows as a DistError, or from gloo as a RuntimeError naming its transport
+        if not (isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error))):
             return sys.__excepthook__(kind, error, trace)
         print(f"error: rank {rank}: lost contact with the other workers ({type(error).__name__}: "
               f"{str(error).splitlines()[0] if str(error) else ''}); stopping. The last checkpoint.pt is intact.",
               file=sys.stderr)
         os._exit(2)
 
-    def stopped(signum, frame):  # torchrun ends every worker when one of them fails
-        fail(f"rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
-             f"the last checkpoint.pt is intact.")
+    def stopped():  # torchrun ends every worker with SIGTERM when one of them fails
+        signal.sigwait({signal.SIGTERM})
+        print(f"error: rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
+              f"the last checkpoint.pt is intact.", file=sys.stderr, flush=True)
+        os._exit(2)  # checkpoints are written to a temporary file and renamed: none is left half-written
 
     sys.excepthook = lost_worker
-    signal.signal(signal.SIGTERM, stopped)
+    # A Python signal handler would run only once the main thread leaves a blocking collective (a
+    # dead peer's may not return before torchrun's SIGKILL), so a thread waits for the signal instead
+    threading.Thread(target=stopped, daemon=True).start()
     if rank > 0:
         sys.stdout = open(os.devnull, "w")
     return rank, world_size
@@ -804,7 +822,7 @@ if __name__ == "__main__":
     rank, world_size = init_distributed(args)  # (0, 1) in a plain run
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume, "--resume")
-        keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
+        keep = {"n_epochs": ckpt["args"]["n_epochs"] if args.n_epochs is None else args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
                 "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
                 "dist_timeout_s": args.dist_timeout_s}
         args = Args(**{**ckpt["args"], **keep})

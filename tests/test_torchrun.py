@@ -170,9 +170,7 @@ def test_a_dead_worker_ends_the_run_and_keeps_the_checkpoint(tmp_path):
         if launcher.poll() is None:
             launcher.kill()
     assert launcher.returncode != 0
-    # rank 0 says why it stopped, unless torchrun's SIGTERM finds it inside a collective and it is
-    # killed after the grace period; then torchrun's own report names the dead worker's signal
-    assert ("rank 0: stopped by torchrun" in stderr or "rank 0: lost contact" in stderr
-            or "Signal 9 (SIGKILL)" in stderr), stderr[-3000:]
+    # rank 0 says why it stopped, also when torchrun's SIGTERM finds it inside a blocking collective
+    assert "rank 0: stopped by torchrun" in stderr or "rank 0: lost contact" in stderr, stderr[-3000:]
     ckpt = torch.load(next(tmp_path.glob("runs/*/checkpoint.pt")), weights_only=True)
     assert ckpt["world_size"] == 2 and len(ckpt["ranks"]) == 1 and ckpt["epoch"] >= 1

@@ -110,17 +110,17 @@ def test_queue_state_round_trip_continues_exactly():
     np.testing.assert_array_equal(restored.values, queue.values)
 
 
-@pytest.mark.parametrize("env_id, batch_size, baw_delta", [
-    ("FetchReach-v4", 128, 0.15), ("FetchPush-v4", 512, 0.01), ("FetchSlide-v4", 512, 0.01),
-    ("FetchPickAndPlace-v4", 512, 0.01), ("HandReach-v3", 512, 0.01), ("FetchPushDense-v4", 512, 0.01),
-    ("HandManipulateBlockRotateZ-v1", 128, 0.1),
+@pytest.mark.parametrize("env_id, batch_size, baw_delta, n_epochs", [
+    ("FetchReach-v4", 128, 0.15, 20), ("FetchPush-v4", 1024, 0.01, 50), ("FetchSlide-v4", 512, 0.01, 20),
+    ("FetchPickAndPlace-v4", 512, 0.01, 20), ("HandReach-v3", 512, 0.01, 20), ("FetchPushDense-v4", 1024, 0.01, 50),
+    ("HandManipulateBlockRotateZ-v1", 128, 0.1, 20),
 ])
-def test_task_defaults(env_id, batch_size, baw_delta):
-    assert wgcsl.Args().batch_size is None and wgcsl.Args().baw_delta is None
+def test_task_defaults(env_id, batch_size, baw_delta, n_epochs):
+    assert wgcsl.Args().batch_size is None and wgcsl.Args().baw_delta is None and wgcsl.Args().n_epochs is None
     args = wgcsl.resolve_task_defaults(wgcsl.Args(env_id=env_id))
-    assert (args.batch_size, args.baw_delta) == (batch_size, baw_delta)
-    kept = wgcsl.resolve_task_defaults(wgcsl.Args(env_id=env_id, batch_size=256, baw_delta=0.5))
-    assert (kept.batch_size, kept.baw_delta) == (256, 0.5)
+    assert (args.batch_size, args.baw_delta, args.n_epochs) == (batch_size, baw_delta, n_epochs)
+    kept = wgcsl.resolve_task_defaults(wgcsl.Args(env_id=env_id, batch_size=256, baw_delta=0.5, n_epochs=3))
+    assert (kept.batch_size, kept.baw_delta, kept.n_epochs) == (256, 0.5, 3)
 
 
 @pytest.mark.parametrize("field, value, needle", [
