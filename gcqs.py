@@ -119,9 +119,10 @@ class Args:
     step2_raw_goals: bool = False
     """feed the desired goal g and the subgoals to the networks un-normalised in step 2 (Eqs. 14-15),
     as the public code does (observations stay normalised). A defect, kept to test whether the
-    paper's curves depend on it: Fetch goals spread about 0.1 m around (1.3, 0.75, 0.42) m, so
-    un-normalised every g and subgoal reads as nearly the same normalised goal, and the KL and Q of
-    step 2 act at that one goal instead of the episode's own"""
+    paper's curves depend on it: FetchPush goals have mean (1.37, 0.75, 0.42) m and std (0.10, 0.10,
+    0.04) m (the goal normaliser after a 20-epoch run), so un-normalised every g and subgoal reads
+    as nearly the same normalised goal, and the KL and Q of step 2 act at that one goal instead of
+    the episode's own"""
     subgoal_fraction: float = 1.0
     """fraction of the episode's T+1 achieved goals used as subgoals in the prior, Eq. (14) (D.1)"""
     subgoal_merge_tol: float = 1e-6
@@ -334,6 +335,12 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
         "t": t,
         "offset": np.where(relabel, future_offset, 0),
     }
+
+
+def step2_goal_input(goals, goal_norm, raw):
+    """The desired goals and subgoals as step 2 (Eqs. 14-15) feeds them to the networks:
+    normalised like every other input, or raw with `--step2-raw-goals` (the public code)."""
+    return goals if raw else goal_norm.normalize(goals)
 
 
 def merge_subgoals(ag, tol):
@@ -1037,8 +1044,7 @@ if __name__ == "__main__":
                         "obs": obs_norm.normalize(sample["obs"]),
                         "obs_next": obs_norm.normalize(sample["obs_next"]),
                         "goal": goal_norm.normalize(sample["goal"]),
-                        "desired_goal": sample["desired_goal"] if args.step2_raw_goals
-                        else goal_norm.normalize(sample["desired_goal"]),
+                        "desired_goal": step2_goal_input(sample["desired_goal"], goal_norm, args.step2_raw_goals),
                         "action": sample["action"],
                         "reward": sample["reward"],
                     }
@@ -1046,7 +1052,7 @@ if __name__ == "__main__":
                     subgoal = data["ag"][sample["ep"][row_sample], row_t]
                     subgoals = {
                         "row_sample": torch.as_tensor(row_sample, device=device),
-                        "subgoal": torch.as_tensor(subgoal if args.step2_raw_goals else goal_norm.normalize(subgoal),
+                        "subgoal": torch.as_tensor(step2_goal_input(subgoal, goal_norm, args.step2_raw_goals),
                                                    device=device),
                         "log_weight": torch.as_tensor(row_log_weight, device=device),
                     }

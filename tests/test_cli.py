@@ -172,8 +172,18 @@ def test_time_estimate_from_first_cycle(script):
     assert "about 2.9 h" in m.time_estimate(2.0, 3.0, 40, args, 40)
 
 
-def test_step2_raw_goals_feeds_step_2_the_raw_goals(tmp_path):
-    """--step2-raw-goals (the public code's inputs to Eqs. 14-15) changes step 2 and so the run."""
+def test_step2_goal_input_is_raw_only_with_the_flag():
+    m = load("gcqs")
+    norm = m.Normalizer(3)
+    norm.update(np.array([[1.2, 0.6, 0.40], [1.4, 0.9, 0.44]], np.float32))
+    goals = np.array([[1.3, 0.75, 0.42], [1.5, 0.6, 0.42]], np.float32)
+    np.testing.assert_array_equal(m.step2_goal_input(goals, norm, raw=True), goals)
+    np.testing.assert_allclose(m.step2_goal_input(goals, norm, raw=False), norm.normalize(goals))
+    assert not np.allclose(norm.normalize(goals), goals)
+
+
+def test_step2_raw_goals_changes_the_run(tmp_path):
+    """--step2-raw-goals (the public code's inputs to Eqs. 14-15) reaches the update: same seed, other KL."""
     rows = {}
     for name, extra in (("normalised", []), ("raw", ["--step2-raw-goals"])):
         cwd = tmp_path / name
