@@ -50,8 +50,9 @@ class Args:
     """scripts expected in every protocol (a missing one is named)"""
     seeds: tuple[int, ...] = (1, 2, 3)
     """seeds expected of each script"""
-    expected: tuple[str, ...] = ("blocks1:20", "blocks13:6")
-    """protocol:epochs pairs that should be complete (blocks13 needs gcqs and ddpg_her only)"""
+    expected: tuple[str, ...] = ("blocks1:20", "blocks13:6:1")
+    """protocol:epochs[:seeds] that should be complete, seeds comma-separated (default `--seeds`);
+    blocks13 needs gcqs and ddpg_her only, and the issue's budget there is one seed"""
     thresholds: tuple[float, ...] = (0.3, 0.45, 0.6)
     """success rates whose first crossing is tabulated"""
     zero_action: bool = True
@@ -102,10 +103,11 @@ def check_expected(runs, args):
     """Lines naming every expected run that is missing or has fewer epochs than expected."""
     lines = []
     for item in args.expected:
-        protocol, epochs = item.split(":")
+        protocol, epochs, *seeds = item.split(":")
+        seeds = [int(s) for s in seeds[0].split(",")] if seeds else args.seeds
         scripts = [s for s in args.scripts if protocol != "blocks13" or s != "wgcsl"]
         for script in scripts:
-            for seed in args.seeds:
+            for seed in seeds:
                 run = runs.get((protocol, script, seed))
                 if run is None:
                     lines.append(f"missing: {protocol}/{script}_seed{seed}")
@@ -355,7 +357,7 @@ def main(args):
     notes = check_expected(runs, args) if not args.runs else []
     for note in notes:
         print(note)
-    groups, wanted = {}, dict(item.split(":") for item in args.expected)
+    groups, wanted = {}, dict(item.split(":")[:2] for item in args.expected)
     for (protocol, script, seed), run in sorted(runs.items()):
         if run["rows"]:
             groups.setdefault((protocol, script), []).append(run)

@@ -69,6 +69,12 @@ def test_threshold_table_and_missing_runs(tmp_path, capsys):
                  "missing: blocks1/wgcsl_seed2", "missing: blocks13/gcqs_seed2", "partial: blocks13/ddpg_her_seed1 has 1 of 2 epochs"]:
         assert line in out and line in notes
     assert "missing: blocks13/wgcsl" not in out  # the 13-block protocol runs gcqs and ddpg_her only
+    # an expected entry may name its seeds: blocks13 with seed 1 only has no missing seed 2
+    args.expected = ("blocks1:4", "blocks13:2:1")
+    _, notes = plot.main(args)
+    assert "partial: blocks13/ddpg_her_seed1 has 1 of 2 epochs" in notes
+    assert not any(n.startswith(("missing: blocks13", "partial: blocks13/gcqs")) for n in notes)
+    assert "missing: blocks1/wgcsl_seed2" in notes
     md = (tmp_path / "fig" / "episodes_to_threshold.md").read_text()
     assert "| blocks1 | gcqs | 2 | 4 | 2000 (3000, 2000) | 4000 (3000, 4000) | 4000 (4000, -) |" in md
     assert "not reached" in md and "missing: blocks1/wgcsl_seed1" in md
