@@ -123,8 +123,12 @@ class Args:
     0.04) m (the goal normaliser after a 20-epoch run), so un-normalised every g and subgoal reads
     as nearly the same normalised goal, and the KL and Q of step 2 act at that one goal instead of
     the episode's own"""
+    subgoals: Literal["all", "future", "ahead"] = "all"
+    """which of the episode's achieved goals are subgoals in the prior, Eq. (14), for the sample at
+    time t. all: ag[0..T] (the public code); future: ag[t+1..T] (the paper's "longer achieved
+    goals"); ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
     subgoal_fraction: float = 1.0
-    """fraction of the episode's T+1 achieved goals used as subgoals in the prior, Eq. (14) (D.1)"""
+    """fraction of the allowed achieved goals (`--subgoals`) used as subgoals in the prior, Eq. (14) (D.1)"""
     subgoal_merge_tol: float = 1e-6
     """achieved goals of one episode within this max-abs distance (raw goal units, metres for Fetch)
     are one mixture component of the prior, weighted by their count. A resting object's stored
@@ -360,28 +364,78 @@ def merge_subgoals(ag, tol):
     return rep
 
 
-def subgoal_times(batch_size, n, fraction, rng):
-    """Which of the episode's n = T+1 achieved goals are subgoals in Eq. (14): all of them, or a
-    random `fraction` (at least one, D.1), drawn before any merging. -> (B, K) time indices."""
-    K = max(1, int(round(fraction * n)))
-    if K == n:
-        return np.broadcast_to(np.arange(n), (batch_size, n))
-    return np.argsort(rng.random((batch_size, n)), axis=1)[:, :K]
+def allowed_subgoals(data, sample, mode, compute_reward):
+    """Which of the episode's achieved goals ag[0..T] may be subgoals of each sample (episode ep,
+    time t), by `--subgoals`: all of them; future: ag[t+1..T]; ahead: future less those that ag[t]
+    already reaches (compute_reward(subgoal, ag[t]) == 0). -> (B, T+1) bool."""
+    B, n = len(sample["t"]), data["ag"].shape[1]
+    if mode == "all":
+        return np.ones((B, n), bool)
+    allowed = np.arange(n) > sample["t"][:, None]
+    if mode == "ahead":
+        ag = data["ag"][sample["ep"]]  # (B, T+1, goal_dim)
+        now = np.repeat(ag[np.arange(B), sample["t"]], n, axis=0)
+        reached = compute_reward(ag.reshape(B * n, -1), now, {}).reshape(B, n) == 0
+        allowed &= ~reached
+    return allowed
+
+
+def subgoal_times(allowed, fraction, rng):
+    """Which allowed achieved goals are subgoals in Eq. (14): all of them, or a random `fraction`
+    of each sample's allowed ones (at least one where any is allowed, D.1), drawn before any
+    merging. allowed: (B, n) bool -> (B, n) time indices, -1 where not drawn."""
+    B, n = allowed.shape
+    n_allowed = allowed.sum(1)
+    K = np.where(n_allowed > 0, np.maximum(1, np.round(fraction * n_allowed)), 0).astype(np.int64)
+    times = np.where(allowed, np.arange(n), -1)
+    if np.all(K == n_allowed):
+        return times
+    keys = np.where(allowed, rng.random((B, n)), 2.0)  # not allowed: sorted last, never drawn
+    order = np.argsort(keys, axis=1)
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(n)[None], axis=1)
+    return np.where(rank < K[:, None], times, -1)
 
 
 def distinct_subgoals(names):
-    """Merge each sample's K subgoals into distinct components with counts: (1/K) sum_k N_k equals
-    sum_j (c_j / K) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals. Returns ragged
-    rows, each sample's together: row_sample (R,), row_t (R,) the component's time index in the
-    episode, row_log_weight (R,) log(c_j / K)."""
+    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
+    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
+    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
+    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
+    (R,) log(c_j / K_i). A sample without subgoals has no row."""
     B, K = names.shape
-    names = np.sort(names, axis=1)  # equal names side by side
-    first = np.ones(names.shape, bool)
-    first[:, 1:] = names[:, 1:] != names[:, :-1]
-    row_sample, col = np.nonzero(first)  # row-major order
-    start = row_sample * K + col
-    count = np.diff(np.append(start, B * K))  # up to the next component (or the next sample's first)
-    return row_sample, names[row_sample, col], np.log(count / K).astype(np.float32)
+    drawn = names >= 0
+    n = int(names.max()) + 1 if drawn.any() else 1
+    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
+    row_sample, row_t = np.divmod(key, n)
+    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
+
+
+def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
+    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
+    and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged)."""
+    sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
+    allowed = allowed_subgoals(data, sample, args.subgoals, compute_reward)
+    times = subgoal_times(allowed, args.subgoal_fraction, rng)  # draw the fraction, then merge
+    names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
+    row_sample, row_t, row_log_weight = distinct_subgoals(names)
+    batch = {
+        "obs": obs_norm.normalize(sample["obs"]),
+        "obs_next": obs_norm.normalize(sample["obs_next"]),
+        "goal": goal_norm.normalize(sample["goal"]),
+        "desired_goal": step2_goal_input(sample["desired_goal"], goal_norm, args.step2_raw_goals),
+        "action": sample["action"],
+        "reward": sample["reward"],
+    }
+    batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
+    subgoal = data["ag"][sample["ep"][row_sample], row_t]
+    subgoals = {
+        "row_sample": torch.as_tensor(row_sample, device=device),
+        "subgoal": torch.as_tensor(step2_goal_input(subgoal, goal_norm, args.step2_raw_goals), device=device),
+        "log_weight": torch.as_tensor(row_log_weight, device=device),
+        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
+    }
+    return batch, subgoals, sample
 
 
 # ---------------------------------------------------------------------------------------------
@@ -506,7 +560,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
            prior_dtype=torch.float32):
     """batch: normalised tensors obs, obs_next, goal (relabelled g'), desired_goal (g), action, reward;
     subgoals: ragged rows of each sample's distinct subgoals (`distinct_subgoals`): row_sample (R,),
-    subgoal (R, goal_dim) normalised, log_weight (R,) log(count / K)."""
+    subgoal (R, goal_dim) normalised, log_weight (R,) log(count / K); has_prior (B,) bool."""
     x = torch.cat([batch["obs"], batch["goal"]], -1)
     x_next = torch.cat([batch["obs_next"], batch["goal"]], -1)
 
@@ -538,12 +592,15 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
     mu, log_std = actor(x_g)
     u = mu + log_std.exp() * torch.randn_like(mu)
-    if args.beta > 0:
+    has_prior = subgoals["has_prior"]  # samples with subgoals (`--subgoals ahead` may leave none)
+    if args.beta > 0 and len(subgoals["row_sample"]) > 0:
         # Eq. (14): prior = target actor at (s, subgoal_j), over each sample's distinct subgoals
         row_sample = subgoals["row_sample"]
         x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)  # (R, in)
         prior_mu, prior_log_std = prior_forward(actor_target, x_sg, prior_dtype, args.prior_chunk_rows)
         kl = kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])
+        if not has_prior.all():
+            kl = torch.where(has_prior, kl, 0.0)  # no subgoal, no KL term: -Q alone
     else:
         kl = torch.zeros_like(u[:, 0])
     kl_loss = (args.beta * kl - critic(x_g, torch.tanh(u)).min(0).values).mean()
@@ -557,7 +614,8 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         "critic_loss": critic_loss.detach(),
         "q_bc_loss": q_bc_loss.detach(),
         "kl_loss": kl_loss.detach(),
-        "kl": kl.mean().detach(),
+        "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
+        "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
         "mean_q": q.mean().detach(),
         # the policy at the desired goal g, before this step: its spread and how far it moves
         "log_std": log_std.mean().detach(),
@@ -683,8 +741,8 @@ def save_atomic(obj, path):
 
 
 PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
-                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "mean_q", "log_std", "abs_action",
-                    "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
+                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "kl_fraction", "mean_q", "log_std",
+                    "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
 
 
 def write_progress(path, rows):
@@ -1031,31 +1089,12 @@ if __name__ == "__main__":
             t0 = time.time()
             for block in range(args.n_update_blocks):
                 for _ in range(args.n_batches):
-                    # Algorithm 1, lines 7-8: sample a minibatch, relabel with future achieved goals
-                    data = buffer.episodes()
-                    sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
-                    # Eq. (14)'s subgoals: draw the fraction, then merge repeated ones
-                    times = subgoal_times(args.batch_size, T + 1, args.subgoal_fraction, rng)
-                    names = np.take_along_axis(data["sg_rep"][sample["ep"]], times, axis=1)  # (B, K)
-                    row_sample, row_t, row_log_weight = distinct_subgoals(names)
-                    prior_rows += len(row_sample)
+                    # Algorithm 1, lines 7-8: sample a minibatch, relabel with future achieved goals;
+                    # Eq. (14)'s subgoals (`--subgoals`): draw the fraction, then merge repeated ones
+                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
+                                                         goal_norm, rng, device)
+                    prior_rows += len(subgoals["row_sample"])
                     offset_counts += np.bincount(sample["offset"], minlength=T + 1)
-                    batch = {
-                        "obs": obs_norm.normalize(sample["obs"]),
-                        "obs_next": obs_norm.normalize(sample["obs_next"]),
-                        "goal": goal_norm.normalize(sample["goal"]),
-                        "desired_goal": step2_goal_input(sample["desired_goal"], goal_norm, args.step2_raw_goals),
-                        "action": sample["action"],
-                        "reward": sample["reward"],
-                    }
-                    batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
-                    subgoal = data["ag"][sample["ep"][row_sample], row_t]
-                    subgoals = {
-                        "row_sample": torch.as_tensor(row_sample, device=device),
-                        "subgoal": torch.as_tensor(step2_goal_input(subgoal, goal_norm, args.step2_raw_goals),
-                                                   device=device),
-                        "log_weight": torch.as_tensor(row_log_weight, device=device),
-                    }
                     # Algorithm 1, lines 9-13
                     losses = update(batch, subgoals, actor, actor_target, critic, critic_target,
                                     actor_optimizer, critic_optimizer, args, prior_dtype)
@@ -1104,6 +1143,7 @@ if __name__ == "__main__":
         for key in ("critic_loss", "q_bc_loss", "kl_loss"):
             writer.add_scalar(f"losses/{key}", means[key], step)
         writer.add_scalar("losses/kl_estimate", means["kl"], step)
+        writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
         writer.add_scalar("losses/mean_q", means["mean_q"], step)
         writer.add_scalar("policy/log_std", means["log_std"], step)
         writer.add_scalar("policy/abs_action", means["abs_action"], step)

@@ -9,7 +9,8 @@ Every run has batch 1024, 1000 episodes per epoch (20 envs x 50 cycles) and 100 
 A finished run leaves, under `benchmarks/results/fetchpush/blocks{B}/{script}_seed{seed}/`:
 - `progress.csv`, the run's own per-epoch log;
 - `events.tfevents` (its TensorBoard file: relabel offsets, successful episode lengths);
-- `manifest.json`: command, commit, torch threads, machine, device, wall time, start and end.
+- `manifest.json`: command, commit, torch threads, machine, device, wall time, start and end, and
+  for GCQS the `--subgoals` reading and the prior dtype the run used (`subgoals`, `prior_dtype`).
 Runs already there with `--n-epochs` rows are skipped, so later sessions add seeds without redoing
 earlier ones. Work in progress lives in `benchmarks/out/fetchpush/` (not in git); a run found there
 with a checkpoint is resumed from it. While a file `PAUSE` exists in `--out`, the next run waits
@@ -95,6 +96,22 @@ def keep(cwd, dest):
     return float(rows[-1]["wall_s"]) if rows else 0.0
 
 
+def gcqs_reading(script, cwd, run_dir=None):
+    """The GCQS settings a result must name: the `--subgoals` reading (from the run's checkpoint)
+    and the prior dtype that `--prior-dtype auto` resolved to on this machine (from the run's own
+    banner, one per start; several if a resumed run moved machines). None for the baselines."""
+    if script not in ("gcqs", "antmaze_gcqs"):
+        return {"subgoals": None, "prior_dtype": None}
+    import torch
+
+    if run_dir is None:
+        (run_dir,) = (cwd / "runs").iterdir()
+    saved = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True, mmap=True)
+    text = (cwd / "stdout.txt").read_text() if (cwd / "stdout.txt").exists() else ""
+    dtypes = sorted(set(re.findall(r", prior (\w+), output ", text)))
+    return {"subgoals": saved["args"].get("subgoals", "all"), "prior_dtype": "+".join(dtypes) or "not recorded"}
+
+
 def run_name(args, script, seed):
     return f"{script}-{args.tag}_seed{seed}" if args.tag else f"{script}_seed{seed}"
 
@@ -138,7 +155,8 @@ if __name__ == "__main__":
                     "script": script, "seed": seed, "extra_args": args.extra_args, "env_id": "FetchPush-v4",
                     "n_epochs": args.n_epochs,
                     "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
-                    "epochs_done": done, "complete": False, **started, "torch_threads": args.threads,
+                    "epochs_done": done, "complete": False, **started, **gcqs_reading(script, cwd),
+                    "torch_threads": args.threads,
                     "device": device_tag.lstrip("_") or "cpu", "machine": machine(), "wall_s": wall_s,
                     "snapshot": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, indent=2) + "\n")
                 print(f"{script} seed {seed}: {done} of {args.n_epochs} epochs kept in {dest} (in progress)")
@@ -182,6 +200,7 @@ if __name__ == "__main__":
                 "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
                 "command": " ".join(["OMP_NUM_THREADS=%d" % args.threads, "python", f"{script}.py"] + cmd[2:]),
                 "resumed": bool(checkpoints), "commit": commit, "uncommitted_changes": dirty,
+                **gcqs_reading(script, cwd),
                 "torch_threads": args.threads, "device": device_tag.lstrip("_") or "cpu", "machine": machine(),
                 "wall_s": wall_s, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "session_wall_s": round(time.time() - started, 1), "complete": True,
