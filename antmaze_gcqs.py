@@ -44,6 +44,8 @@ Where this script differs from gcqs.py:
   replacement from the episode's T+1, instead of all T+1 of them: the mixture density over K
   draws is an unbiased estimate of the one over all T+1, and its rows per update are at most B*K,
   whatever T is (all T+1 would be a million rows per update at batch 1024 and T = 1000).
+  `--subgoals` (gcqs.py's readings) filters the achieved goals before the draw: K draws from
+  ag[t+1..T] (`future`) or from those of them that ag[t] does not already reach (`ahead`).
 - Defaults per epoch: 50 cycles of 2 episodes and 40 updates (Table 1: 50 cycles, 40 batches,
   2 rollouts per worker; the paper's 16 workers are one process here). A cycle is 1000 env steps
   on U, as a Fetch cycle of 20 episodes x 50 steps, and an epoch 50,000 steps. 10 test episodes
@@ -168,6 +170,10 @@ class Args:
     T=200 / 500 / 1000: 142 / 144 / 147. The cost grows evenly, about 0.9 ms per subgoal, with no
     knee; 64 gives each sample at least the T+1 = 51 subgoals the paper's Fetch runs had, at 2x
     the prior-free update and 1.2x K=32's"""
+    subgoals: Literal["all", "future", "ahead"] = "all"
+    """which of the episode's achieved goals are subgoals in the prior, Eq. (14), for the sample at
+    time t. all: ag[0..T] (the public code); future: ag[t+1..T] (the paper's "longer achieved
+    goals"); ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
     subgoal_merge_tol: float = 1e-6
     """achieved goals of one episode within this max-abs distance (raw goal units) are one mixture
     component of the prior, weighted by their count (as gcqs.py); draws of the same step always are"""
@@ -485,26 +491,55 @@ def merge_subgoals(ag, tol):
     return rep
 
 
-def sample_subgoals(batch_size, n, K, rng):
-    """Eq. (14)'s subgoals for each sample: K draws, uniform with replacement, from the episode's
-    n = T+1 achieved goals; (1/K) sum_k N(u; mu(s, sg_k)) is an unbiased estimate of the mixture
-    over all n. -> (B, K) time indices; cost O(B K), whatever n is."""
-    return rng.integers(0, n, (batch_size, K))
+def allowed_subgoals(data, sample, mode, compute_reward):
+    """Which of the episode's achieved goals ag[0..T] may be subgoals of each sample (episode ep,
+    time t), by `--subgoals`: all of them; future: ag[t+1..T]; ahead: future less those that ag[t]
+    already reaches (compute_reward(subgoal, ag[t]) == 0). -> (B, T+1) bool."""
+    B, n = len(sample["t"]), data["ag"].shape[1]
+    if mode == "all":
+        return np.ones((B, n), bool)
+    allowed = np.arange(n) > sample["t"][:, None]
+    if mode == "ahead":
+        ag = data["ag"][sample["ep"]]  # (B, T+1, goal_dim)
+        now = np.repeat(ag[np.arange(B), sample["t"]], n, axis=0)
+        reached = compute_reward(ag.reshape(B * n, -1), now, {}).reshape(B, n) == 0
+        allowed &= ~reached
+    return allowed
+
+
+def sample_subgoals(data, sample, mode, K, compute_reward, rng):
+    """Eq. (14)'s subgoals for each sample: K draws, uniform with replacement, from the achieved
+    goals that `--subgoals` allows; (1/K) sum_k N(u; mu(s, sg_k)) is an unbiased estimate of the
+    mixture over all of them. -> (B, K) time indices, -1 for a sample with none allowed. all and
+    future cost O(B K), whatever T is; ahead checks every future goal of each sample, O(B T)."""
+    B, n = len(sample["t"]), data["ag"].shape[1]
+    if mode == "all":
+        return rng.integers(0, n, (B, K))
+    t = sample["t"][:, None]
+    if mode == "future":
+        return t + 1 + rng.integers(0, n - 1 - t, (B, K))  # t+1..T
+    allowed = allowed_subgoals(data, sample, mode, compute_reward)  # (B, T+1)
+    n_allowed = allowed.sum(1)
+    pick = rng.integers(0, np.maximum(n_allowed, 1)[:, None], (B, K))  # the pick-th allowed goal
+    # find it in the running count of allowed goals, all rows in one sorted array
+    stride = n + 1
+    running = (np.cumsum(allowed, 1) + stride * np.arange(B)[:, None]).ravel()
+    flat = np.searchsorted(running, pick + 1 + stride * np.arange(B)[:, None])
+    return np.where(n_allowed[:, None] > 0, flat - n * np.arange(B)[:, None], -1)
 
 
 def distinct_subgoals(names):
-    """Merge each sample's K subgoals into distinct components with counts: (1/K) sum_k N_k equals
-    sum_j (c_j / K) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals. Returns ragged
-    rows, each sample's together: row_sample (R,), row_t (R,) the component's time index in the
-    episode, row_log_weight (R,) log(c_j / K)."""
+    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
+    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
+    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
+    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
+    (R,) log(c_j / K_i). A sample without subgoals has no row."""
     B, K = names.shape
-    names = np.sort(names, axis=1)  # equal names side by side
-    first = np.ones(names.shape, bool)
-    first[:, 1:] = names[:, 1:] != names[:, :-1]
-    row_sample, col = np.nonzero(first)  # row-major order
-    start = row_sample * K + col
-    count = np.diff(np.append(start, B * K))  # up to the next component (or the next sample's first)
-    return row_sample, names[row_sample, col], np.log(count / K).astype(np.float32)
+    drawn = names >= 0
+    n = int(names.max()) + 1 if drawn.any() else 1
+    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
+    row_sample, row_t = np.divmod(key, n)
+    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -629,7 +664,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
            prior_dtype=torch.float32):
     """batch: normalised tensors obs, obs_next, goal (relabelled g'), desired_goal (g), action, reward;
     subgoals: ragged rows of each sample's distinct subgoals (`distinct_subgoals`): row_sample (R,),
-    subgoal (R, goal_dim) normalised, log_weight (R,) log(count / K)."""
+    subgoal (R, goal_dim) normalised, log_weight (R,) log(count / K); has_prior (B,) bool."""
     x = torch.cat([batch["obs"], batch["goal"]], -1)
     x_next = torch.cat([batch["obs_next"], batch["goal"]], -1)
 
@@ -661,12 +696,15 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
     mu, log_std = actor(x_g)
     u = mu + log_std.exp() * torch.randn_like(mu)
-    if args.beta > 0:
+    has_prior = subgoals["has_prior"]  # samples with subgoals (`--subgoals ahead` may leave none)
+    if args.beta > 0 and len(subgoals["row_sample"]) > 0:
         # Eq. (14): prior = target actor at (s, subgoal_j), over each sample's distinct subgoals
         row_sample = subgoals["row_sample"]
         x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)  # (R, in)
         prior_mu, prior_log_std = prior_forward(actor_target, x_sg, prior_dtype, args.prior_chunk_rows)
         kl = kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])
+        if not has_prior.all():
+            kl = torch.where(has_prior, kl, 0.0)  # no subgoal, no KL term: -Q alone
     else:
         kl = torch.zeros_like(u[:, 0])
     kl_loss = (args.beta * kl - critic(x_g, torch.tanh(u)).min(0).values).mean()
@@ -680,7 +718,8 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         "critic_loss": critic_loss.detach(),
         "q_bc_loss": q_bc_loss.detach(),
         "kl_loss": kl_loss.detach(),
-        "kl": kl.mean().detach(),
+        "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
+        "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
         "mean_q": q.mean().detach(),
         # the policy at the desired goal g, before this step: its spread and how far it moves
         "log_std": log_std.mean().detach(),
@@ -688,13 +727,13 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     }
 
 
-def make_batch(data, batch_size, relabel_ratio, n_subgoals, compute_reward, obs_norm, goal_norm, rng, device):
-    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch and each sample's
-    distinct subgoal rows. Nothing here is (B, T) sized: rows per update are at most B*K."""
-    T = data["actions"].shape[1]
-    sample = relabel_future(data, batch_size, relabel_ratio, compute_reward, rng)
-    times = sample_subgoals(batch_size, T + 1, n_subgoals, rng)  # (B, K)
-    names = data["sg_rep"][sample["ep"][:, None], times]  # (B, K)
+def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
+    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
+    and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged).
+    Under `--subgoals all` / `future` nothing here is (B, T) sized: rows per update are at most B*K."""
+    sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
+    times = sample_subgoals(data, sample, args.subgoals, args.n_subgoals, compute_reward, rng)  # (B, K)
+    names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = distinct_subgoals(names)
     batch = {
         "obs": obs_norm.normalize(sample["obs"]),
@@ -709,6 +748,7 @@ def make_batch(data, batch_size, relabel_ratio, n_subgoals, compute_reward, obs_
         "row_sample": torch.as_tensor(row_sample, device=device),
         "subgoal": torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]), device=device),
         "log_weight": torch.as_tensor(row_log_weight, device=device),
+        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
     }
     return batch, subgoals, sample
 
@@ -842,7 +882,7 @@ def save_atomic(obj, path):
 
 PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "final_distance", "min_distance",
                     "train_success_rate", "train_min_distance", "critic_loss", "q_bc_loss", "kl_loss", "kl",
-                    "mean_q", "log_std", "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s",
+                    "kl_fraction", "mean_q", "log_std", "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s",
                     "update_s", "eval_s"]
 
 
@@ -1197,9 +1237,8 @@ if __name__ == "__main__":
                 for _ in range(args.n_batches):
                     # Algorithm 1, lines 7-8: sample a minibatch, relabel with future achieved goals;
                     # Eq. (14)'s K subgoals per sample, repeated ones merged
-                    batch, subgoals, sample = make_batch(buffer.episodes(), args.batch_size, args.relabel_ratio,
-                                                         args.n_subgoals, compute_reward, obs_norm, goal_norm,
-                                                         rng, device)
+                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
+                                                         goal_norm, rng, device)
                     prior_rows += len(subgoals["row_sample"])
                     offset_counts += np.bincount(sample["offset"], minlength=T + 1)
                     # Algorithm 1, lines 9-13
@@ -1253,6 +1292,7 @@ if __name__ == "__main__":
         for key in ("critic_loss", "q_bc_loss", "kl_loss"):
             writer.add_scalar(f"losses/{key}", means[key], step)
         writer.add_scalar("losses/kl_estimate", means["kl"], step)
+        writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
         writer.add_scalar("losses/mean_q", means["mean_q"], step)
         writer.add_scalar("policy/log_std", means["log_std"], step)
         writer.add_scalar("policy/abs_action", means["abs_action"], step)

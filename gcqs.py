@@ -25,6 +25,11 @@ Where this script differs from the paper's text or its public code:
   resting object gives a handful of components instead of T+1), the target actor runs only on
   those rows, in cache-sized chunks, in bfloat16 where the hardware has it (`--prior-dtype`).
   The plain form is the reference in tests/test_gcqs_update.py.
+- Which achieved goals are the subgoals of Eq. (14), `--subgoals`: the public code takes all of
+  the episode's ag[0..T] (`all`); the paper describes "longer achieved goals" further along the
+  trajectory than s, i.e. ag[t+1..T] for the sample at time t (`future`); `ahead` also drops those
+  that ag[t] already reaches (the env's compute_reward), and a sample left with none has no KL
+  term. In FetchPush most of ag[0..T] is the block's resting place, a goal s already holds.
 - Neither actor loss has DDPG's action L2 penalty (the public code has none), so there is no
   `--action-l2` flag here; `ddpg_her.py` has one.
 """
@@ -380,7 +385,7 @@ def allowed_subgoals(data, sample, mode, compute_reward):
     return allowed
 
 
-def subgoal_times(allowed, fraction, rng):
+def sample_subgoals(allowed, fraction, rng):
     """Which allowed achieved goals are subgoals in Eq. (14): all of them, or a random `fraction`
     of each sample's allowed ones (at least one where any is allowed, D.1), drawn before any
     merging. allowed: (B, n) bool -> (B, n) time indices, -1 where not drawn."""
@@ -416,7 +421,7 @@ def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
     and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged)."""
     sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
     allowed = allowed_subgoals(data, sample, args.subgoals, compute_reward)
-    times = subgoal_times(allowed, args.subgoal_fraction, rng)  # draw the fraction, then merge
+    times = sample_subgoals(allowed, args.subgoal_fraction, rng)  # draw the fraction, then merge
     names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = distinct_subgoals(names)
     batch = {

@@ -113,8 +113,7 @@ def time_update(buffer, obs_norm, goal_norm, dims, K, batch_size, reps, beta=0.2
         return am.sparse_reward(ag, g, args.success_radius)
 
     def make():
-        return am.make_batch(buffer.episodes(), batch_size, args.relabel_ratio, K, reward, obs_norm, goal_norm,
-                             rng, torch.device("cpu"))
+        return am.make_batch(buffer.episodes(), args, reward, obs_norm, goal_norm, rng, torch.device("cpu"))
 
     batch, subgoals, _ = make()
     median, fastest = timings(lambda: am.update(batch, subgoals, actor, actor_target, critic, critic_target, *opts,

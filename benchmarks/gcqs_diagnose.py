@@ -224,14 +224,17 @@ def diagnose(ckpt, args):
     mu.requires_grad_(True)
     log_std.requires_grad_(True)
     u = mu + log_std.exp() * torch.randn_like(mu)
-    times = gcqs.subgoal_times(args.batch_size, T + 1, run_args["subgoal_fraction"], rng)
-    names = np.take_along_axis(data["sg_rep"][sample["ep"]], times, axis=1)
+    allowed = gcqs.allowed_subgoals(data, sample, run_args.get("subgoals", "all"), compute_reward)
+    times = gcqs.sample_subgoals(allowed, run_args["subgoal_fraction"], rng)
+    names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = gcqs.distinct_subgoals(names)
+    has_prior = torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0)
     row_sample = torch.as_tensor(row_sample)
     subgoal = to_input(data["ag"][sample["ep"][row_sample.numpy()], row_t])
     prior_mu, prior_log_std = gcqs.prior_forward(actor_target, torch.cat([obs[row_sample], subgoal], -1),
                                                  torch.float32, run_args["prior_chunk_rows"])
     kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
+    kl = torch.where(has_prior, kl, 0.0)  # a sample without subgoals has no KL term (`--subgoals ahead`)
     q = critic(x_g, torch.tanh(u)).min(0).values
     g_kl_mu, g_kl_std = torch.autograd.grad((beta * kl).sum(), [mu, log_std], retain_graph=True)
     g_q_mu, g_q_std = torch.autograd.grad((-q).sum(), [mu, log_std])
@@ -261,6 +264,7 @@ def diagnose(ckpt, args):
     for _ in range(args.noise_draws):
         u = mu + log_std.exp() * torch.randn_like(mu)
         kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
+    kl = torch.where(has_prior, kl, 0.0)  # a sample without subgoals has no KL term (`--subgoals ahead`)
         q = critic(x_g, torch.tanh(u)).min(0).values
         (g_kl,) = torch.autograd.grad((beta * kl).sum(), mu)
         (g_q,) = torch.autograd.grad((-q).sum(), mu)

@@ -95,23 +95,19 @@ def ddpg_style_update(batch, actor, actor_target, critic, critic_target, actor_o
     critic.requires_grad_(True)
 
 
-def make_batch(ckpt, buffer, obs_norm, goal_norm, compute_reward, batch_size, rng, distinct):
-    """One minibatch as gcqs.py's loop builds it; `distinct=False` names every subgoal apart."""
-    data = buffer.episodes()
-    T = buffer.T
-    sample = gcqs.relabel_future(data, batch_size, 0.8, compute_reward, rng)
-    rep = data["sg_rep"][sample["ep"]] if distinct else np.broadcast_to(np.arange(T + 1), (batch_size, T + 1))
-    times = gcqs.subgoal_times(batch_size, T + 1, 1.0, rng)
-    row_sample, row_t, log_w = gcqs.distinct_subgoals(np.take_along_axis(rep, times, axis=1))
-    subgoal = data["ag"][sample["ep"][row_sample], row_t]
-    if not distinct:  # random goals: nothing repeats
+def make_batch(args, buffer, obs_norm, goal_norm, compute_reward, rng, distinct):
+    """One minibatch as gcqs.py's loop builds it (`gcqs.make_batch`); `distinct=False` replaces the
+    subgoals with random goals, so that nothing repeats and no component merges."""
+    batch, subgoals, _ = gcqs.make_batch(buffer.episodes(), args, compute_reward, obs_norm, goal_norm, rng,
+                                         torch.device("cpu"))
+    if not distinct:
+        T = buffer.T
+        subgoal = buffer.episodes()["ag"][rng.integers(0, buffer.size, args.batch_size)].reshape(-1, 3)
         subgoal = rng.normal(subgoal.mean(0), subgoal.std(0) + 1e-2, subgoal.shape).astype(np.float32)
-    batch = {key: torch.as_tensor(value) for key, value in {
-        "obs": obs_norm.normalize(sample["obs"]), "obs_next": obs_norm.normalize(sample["obs_next"]),
-        "goal": goal_norm.normalize(sample["goal"]), "desired_goal": goal_norm.normalize(sample["desired_goal"]),
-        "action": sample["action"], "reward": sample["reward"]}.items()}
-    subgoals = {"row_sample": torch.as_tensor(row_sample), "subgoal": torch.as_tensor(goal_norm.normalize(subgoal)),
-                "log_weight": torch.as_tensor(log_w)}
+        subgoals = {"row_sample": torch.arange(args.batch_size).repeat_interleave(T + 1),
+                    "subgoal": torch.as_tensor(goal_norm.normalize(subgoal)),
+                    "log_weight": torch.full((args.batch_size * (T + 1),), -float(np.log(T + 1))),
+                    "has_prior": torch.ones(args.batch_size, dtype=torch.bool)}
     return batch, subgoals
 
 
@@ -149,13 +145,14 @@ def time_updates(ckpt, batch_size, reps):
     d_args = ddpg_her.Args()
 
     rng = np.random.default_rng(0)
-    batch, subgoals = make_batch(ckpt, buffer, obs_norm, goal_norm, compute_reward, batch_size, rng, True)
-    _, worst = make_batch(ckpt, buffer, obs_norm, goal_norm, compute_reward, batch_size, rng, False)
+    batch, subgoals = make_batch(args, buffer, obs_norm, goal_norm, compute_reward, rng, True)
+    _, worst = make_batch(args, buffer, obs_norm, goal_norm, compute_reward, rng, False)
     T = buffer.T
     every = {"row_sample": torch.arange(batch_size).repeat_interleave(T + 1),
              "subgoal": torch.as_tensor(goal_norm.normalize(
                  buffer.episodes()["ag"][rng.integers(0, buffer.size, batch_size)].reshape(-1, goal_dim))),
-             "log_weight": torch.full((batch_size * (T + 1),), -float(np.log(T + 1)))}
+             "log_weight": torch.full((batch_size * (T + 1),), -float(np.log(T + 1))),
+             "has_prior": torch.ones(batch_size, dtype=torch.bool)}
     auto = gcqs.resolve_prior_dtype("auto", torch.device("cpu"))
     plain_args = gcqs.Args(**{**vars(args), "prior_chunk_rows": 10**9})
 
@@ -177,7 +174,7 @@ def time_updates(ckpt, batch_size, reps):
     result = {name: median_time(fn, reps) for name, fn in variants.items()}
     actor.load_state_dict(state["actor"]), critic.load_state_dict(state["critic"])
     result["batch building (relabel, subgoal rows, normalise)"] = median_time(
-        lambda: make_batch(ckpt, buffer, obs_norm, goal_norm, compute_reward, batch_size, rng, True), reps)
+        lambda: make_batch(args, buffer, obs_norm, goal_norm, compute_reward, rng, True), reps)
     x = torch.cat([batch["obs"][subgoals["row_sample"]], subgoals["subgoal"]], -1)
     with torch.no_grad(), torch.autocast("cpu", dtype=auto, enabled=auto != torch.float32):
         whole = median_time(lambda: [actor_target(c) for c in x.split(args.prior_chunk_rows)], reps)

@@ -180,7 +180,8 @@ def test_env_seeds_do_not_overlap():
 def test_subgoal_sampler_is_uniform_over_the_episode():
     T, B, K = 1000, 1024, 64
     rng = np.random.default_rng(0)
-    times = am.sample_subgoals(B, T + 1, K, rng)
+    sample = {"t": rng.integers(0, T, B), "ep": np.zeros(B, np.int64)}
+    times = am.sample_subgoals({"ag": np.zeros((1, T + 1, 2))}, sample, "all", K, None, rng)
     assert times.shape == (B, K) and times.min() == 0 and times.max() == T
     counts = np.bincount(times.ravel(), minlength=T + 1)
     expected = B * K / (T + 1)
@@ -202,7 +203,7 @@ def long_episodes(T, n_episodes, rng, obs_dim=29):
             "g": np.repeat(ag[:, -1:], T, axis=1), "actions": rng.uniform(-1, 1, (n_episodes, T, 8)).astype(np.float32)}
 
 
-def batch_for(T, B, K, seed=0):
+def batch_for(T, B, K, seed=0, subgoals="all"):
     rng = np.random.default_rng(seed)
     buffer = am.ReplayBuffer(4 * T, T, 29, 2, 8, merge_tol=1e-6)
     buffer.store(long_episodes(T, 4, rng))
@@ -211,8 +212,8 @@ def batch_for(T, B, K, seed=0):
     def reward(ag, g, info):
         return am.sparse_reward(ag, g, 0.45)
 
-    return buffer, lambda: am.make_batch(buffer.episodes(), B, 0.8, K, reward, obs_norm, goal_norm, rng,
-                                         torch.device("cpu"))
+    args = am.Args(batch_size=B, relabel_ratio=0.8, n_subgoals=K, subgoals=subgoals)
+    return buffer, lambda: am.make_batch(buffer.episodes(), args, reward, obs_norm, goal_norm, rng, torch.device("cpu"))
 
 
 def test_rows_and_memory_per_update_do_not_grow_with_T():
@@ -264,7 +265,8 @@ def test_k_subgoal_prior_density_is_unbiased_for_the_whole_episode():
     u = mu + 0.5 * log_std.exp() * torch.randn_like(mu)  # where the prior has mass
     exact = plain_mixture_log_prob(u, actor, obs, torch.as_tensor(ag)).exp().item()
     names = am.merge_subgoals(ag[None], 1e-6)[0]
-    times = am.sample_subgoals(reps, T + 1, K, rng)
+    sample = {"t": rng.integers(0, T, reps), "ep": np.zeros(reps, np.int64)}
+    times = am.sample_subgoals({"ag": ag[None]}, sample, "all", K, None, rng)
 
     def density(times):
         row_sample, row_t, log_w = am.distinct_subgoals(names[times])
@@ -291,7 +293,7 @@ def test_k_subgoal_prior_density_is_unbiased_for_the_whole_episode():
 
 # ---------------------------------------------------------------------------------------------
 # Twins of gcqs.py's pieces: the same code, same inputs and same outputs
-TWINS = ["Normalizer", "relabel_future", "merge_subgoals", "distinct_subgoals", "Actor", "EnsembleLinear", "Critic",
+TWINS = ["Normalizer", "relabel_future", "merge_subgoals", "allowed_subgoals", "distinct_subgoals", "Actor", "EnsembleLinear", "Critic",
          "gaussian_log_prob", "segment_logsumexp", "prior_forward", "prior_log_prob", "kl_estimate",
          "resolve_prior_dtype", "soft_update", "update", "policy_action", "fail", "load_checkpoint", "save_atomic",
          "write_progress", "time_estimate", "show_progress"]

@@ -10,21 +10,22 @@ from conftest import load
 gcqs = load("gcqs")
 
 
-def test_subgoal_times_all_and_fraction():
+def test_subgoal_sampler_all_and_fraction():
     rng = np.random.default_rng(0)
     B, n = 4000, 51
     state = rng.bit_generator.state
-    np.testing.assert_array_equal(gcqs.subgoal_times(B, n, 1.0, rng), np.broadcast_to(np.arange(n), (B, n)))
+    everything = np.ones((B, n), bool)
+    np.testing.assert_array_equal(gcqs.sample_subgoals(everything, 1.0, rng), np.broadcast_to(np.arange(n), (B, n)))
     assert rng.bit_generator.state == state  # the default draws nothing
-    idx = np.sort(gcqs.subgoal_times(B, n, 0.2, rng), axis=1)
+    times = gcqs.sample_subgoals(everything, 0.2, rng)
     K = round(0.2 * n)
-    assert idx.shape == (B, K)
-    assert np.all(np.diff(idx, axis=1) > 0)  # distinct times
+    assert times.shape == (B, n) and np.all((times >= 0).sum(1) == K)
+    assert np.all((times == np.arange(n)) | (times == -1))  # a time index where drawn
     # each time is chosen with probability K / n: within 5 standard errors
-    freq = np.bincount(idx.ravel(), minlength=n) / B
+    freq = (times >= 0).mean(0)
     p = K / n
     assert np.all(np.abs(freq - p) < 5 * math.sqrt(p * (1 - p) / B))
-    assert gcqs.subgoal_times(B, n, 1e-6, rng).shape == (B, 1)  # at least one subgoal
+    assert np.all((gcqs.sample_subgoals(everything, 1e-6, rng) >= 0).sum(1) == 1)  # at least one subgoal
 
 
 def test_merge_subgoals_names_components():
@@ -129,7 +130,8 @@ def test_merged_chunked_prior_equals_plain_float32(kind, fraction):
     assert np.all(rep[:5] == np.arange(n))
     actor = gcqs.Actor(25, 3, 4)
     obs, u = torch.randn(B, 25), torch.randn(B, 4)
-    times = gcqs.subgoal_times(B, n, fraction, np.random.default_rng(5))
+    times = gcqs.sample_subgoals(np.ones((B, n), bool), fraction, np.random.default_rng(5))
+    times = np.sort(times, axis=1)[:, n - (times[0] >= 0).sum():]  # the K drawn ones (K equal for all)
     expected = plain_prior_log_prob(u, actor, obs, torch.as_tensor(np.take_along_axis(ag, times[..., None], 1)))
     got, (_, _, row_sample) = fast_prior_log_prob(u, actor, obs, ag, rep, times, torch.float32, chunk_rows=500)
     assert len(row_sample) > 500  # more than one chunk
@@ -177,7 +179,7 @@ def test_bf16_prior_within_derived_bound_and_kl_close_to_float32():
     actor = gcqs.Actor(25, 3, 4)
     with torch.no_grad():  # a trained-looking policy: smaller, varied sigmas
         actor.log_std.bias.add_(-1.5)
-    obs, times = torch.randn(B, 25), gcqs.subgoal_times(B, n, 1.0, None)
+    obs, times = torch.randn(B, 25), gcqs.sample_subgoals(np.ones((B, n), bool), 1.0, None)
     mu_q, log_std_q = actor(torch.cat([obs, torch.randn(B, 3)], -1))
     u = (mu_q + log_std_q.exp() * torch.randn(B, 4)).detach()
     f32, (mu32, ls32, row_sample) = fast_prior_log_prob(u, actor, obs, ag, rep, times, torch.float32, 4096)
@@ -282,7 +284,7 @@ def make_update_inputs(B=64, K=51, seed=3):
     actor_t.load_state_dict(actor.state_dict()), critic_t.load_state_dict(critic.state_dict())
     opts = torch.optim.Adam(actor.parameters(), 1e-3), torch.optim.Adam(critic.parameters(), 1e-3)
     subgoals = {"row_sample": torch.arange(B).repeat_interleave(K), "subgoal": torch.randn(B * K, 3),
-                "log_weight": torch.full((B * K,), -math.log(K))}
+                "log_weight": torch.full((B * K,), -math.log(K)), "has_prior": torch.ones(B, dtype=torch.bool)}
     return batch, subgoals, actor, actor_t, critic, critic_t, opts
 
 
