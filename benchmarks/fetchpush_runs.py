@@ -183,6 +183,8 @@ if __name__ == "__main__":
             pause = Path(args.out).resolve() / "PAUSE"
             while pause.exists():  # a file that holds the next run back (e.g. while a timing needs both cores)
                 time.sleep(10)
+            # the code this run starts with (the tree may have moved on since this driver started)
+            commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
             dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", f"{script}.py"], cwd=ROOT).returncode != 0
             (cwd / "started.json").write_text(json.dumps({
                 "command": " ".join(["OMP_NUM_THREADS=%d" % args.threads, "python", f"{script}.py"] + cmd[2:]),
