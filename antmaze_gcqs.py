@@ -627,9 +627,12 @@ def prior_forward(actor_target, x, dtype, chunk_rows):
 
 
 def prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight):
-    """Eq. (14) over distinct subgoals, weighted by their counts: log sum_j (c_j/K) N(u; mu_j, sigma_j),
-    which equals log (1/K) sum_k N(u; mu_k, sigma_k) over all K subgoals.
-    u: (B, A); prior_mu, prior_log_std: (R, A) rows of samples row_sample (R,) -> (B,)."""
+    """Eq. (14) over distinct subgoals, weighted by their counts: log sum_j (c_j/K) N(u; mu_j, sigma_j).
+    It equals log (1/K) sum_k N(u; mu_k, sigma_k) over all K subgoals where merged subgoals are equal,
+    and approximates it where `--subgoal-merge-tol` merges goals that differ (by up to the tolerance).
+    u: (B, A); prior_mu, prior_log_std: (R, A) rows of samples row_sample (R,) -> (B,).
+    Eq. (14) as written, for subgoals sg (B, K, goal_dim), mu_k, log_std_k = actor_target(s, sg_k):
+        torch.logsumexp(gaussian_log_prob(u[:, None], mu_k, log_std_k), dim=1) - math.log(K)"""
     log_probs = gaussian_log_prob(u[row_sample], prior_mu, prior_log_std) + row_log_weight  # (R,)
     return segment_logsumexp(log_probs, row_sample, u.shape[0])
 
@@ -676,10 +679,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         y = torch.clamp(batch["reward"] + args.gamma * q_next, -1.0 / (1.0 - args.gamma), 0.0)
     q = critic(x, batch["action"])  # (2, B)
     critic_loss = 0.5 * ((q - y) ** 2).mean(1).sum()
-    critic_optimizer.zero_grad()
-    critic_loss.backward()
-    all_reduce_grads(critic)
-    critic_optimizer.step()
+    optimizer_step(critic_optimizer, critic_loss, critic)
 
     critic.requires_grad_(False)  # actor steps need dQ/da only
     # Algorithm 1, line 11 / Eq. (12): Q-BC on relabelled goals g'
@@ -687,10 +687,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     a_pi = torch.tanh(mu + log_std.exp() * torch.randn_like(mu))
     a_bc = torch.tanh(mu) if args.bc_action == "mean" else a_pi  # log pi(a|s,g') at a fixed variance
     q_bc_loss = args.bc_coef * ((a_bc - batch["action"]) ** 2).mean() - critic(x, a_pi).min(0).values.mean()
-    actor_optimizer.zero_grad()
-    q_bc_loss.backward()
-    all_reduce_grads(actor)
-    actor_optimizer.step()
+    optimizer_step(actor_optimizer, q_bc_loss, actor)
 
     # Algorithm 1, line 13 / Eqs. (14)-(15): on the desired goal g, stay close to the subgoal prior
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
@@ -708,10 +705,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     else:
         kl = torch.zeros_like(u[:, 0])
     kl_loss = (args.beta * kl - critic(x_g, torch.tanh(u)).min(0).values).mean()
-    actor_optimizer.zero_grad()
-    kl_loss.backward()
-    all_reduce_grads(actor)
-    actor_optimizer.step()
+    optimizer_step(actor_optimizer, kl_loss, actor)
     critic.requires_grad_(True)
 
     return {
@@ -996,6 +990,14 @@ def broadcast_parameters(*modules):
     with torch.no_grad():
         for t, value in zip(tensors, flat.split([t.numel() for t in tensors])):
             t.copy_(value.view_as(t))
+
+
+def optimizer_step(optimizer, loss, module):
+    """zero_grad, backward, the gradients summed over torchrun workers (nothing in a plain run), step."""
+    optimizer.zero_grad()
+    loss.backward()
+    all_reduce_grads(module)
+    optimizer.step()
 
 
 def all_reduce_grads(module):

@@ -1,18 +1,25 @@
 # GCQS (Goal-Conditioned RL with Q-BC and Subgoals), Algorithm 1 of the paper, in one file. Docs: README.md
 """GCQS on goal-conditioned Fetch / Hand tasks (gymnasium-robotics).
 
-Reading guide: Args -> env factory -> normaliser -> replay buffer, `future` relabeller and subgoal
-sampler -> actor and twin-Q critic -> one update (Algorithm 1, lines 9-13) -> the training loop.
+Reading order: Args, env, normaliser, replay buffer and `future` relabeller, subgoals (Eq. 14),
+actor and twin-Q critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14).
+Below the banner "Running it" sit checkpoints, many workers and input checks.
 
-Where this script differs from the paper's text or its public code:
+Where this script differs from the paper's text or its public code (README, "gcqs.py against
+Algorithm 1"):
 - Eq. (12) writes the BC term as log pi(a|s,g'); here it is mean((tanh(mu) - a)^2), the
   fixed-variance Gaussian log-likelihood of the buffer action, weighted by `bc_coef`. The public
   code takes the squared error of a sampled action a~ instead (`--bc-action sample`), which drives
-  the policy's sigma to 0 and with it lets the KL of Eq. (15) pin the policy to the prior: on
-  FetchPush that form does not learn here (README, "Results").
+  the policy's sigma to 0 and with it lets the KL of Eq. (15) pin the policy to the prior
+  (docs/results-fetchpush.md).
 - The public code feeds the raw (un-normalised) desired goal and subgoals to the networks in the
   subgoal step (Eqs. 14-15) while every other input is normalised. Here they are normalised too;
   `--step2-raw-goals` restores the public code's inputs.
+- Which achieved goals are the subgoals of Eq. (14), `--subgoals`: the public code takes all of
+  the episode's ag[0..T] (`all`); the paper describes "longer achieved goals" further along the
+  trajectory than s, i.e. ag[t+1..T] for the sample at time t (`future`); `ahead` also drops those
+  that ag[t] already reaches (the env's compute_reward), and a sample left with none has no KL
+  term. In FetchPush most of ag[0..T] is the block's resting place, a goal s already holds.
 - The public code evaluates with a sampled action; here test episodes use the mean action
   tanh(mu) unless `--eval-stochastic`.
 - The public code repeats the block of `n_batches` updates 13 times per cycle on a GPU and once on
@@ -20,16 +27,11 @@ Where this script differs from the paper's text or its public code:
 - Table 1 lists 5000 warm-up steps; the single-process code the paper builds on has none, nor
   does this script.
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
-- The prior of Eq. (14) is computed in a fast form that equals it: achieved goals of one episode
-  that agree within `--subgoal-merge-tol` are one mixture component weighted by its count (a
-  resting object gives a handful of components instead of T+1), the target actor runs only on
-  those rows, in cache-sized chunks, in bfloat16 where the hardware has it (`--prior-dtype`).
-  The plain form is the reference in tests/test_gcqs_update.py.
-- Which achieved goals are the subgoals of Eq. (14), `--subgoals`: the public code takes all of
-  the episode's ag[0..T] (`all`); the paper describes "longer achieved goals" further along the
-  trajectory than s, i.e. ag[t+1..T] for the sample at time t (`future`); `ahead` also drops those
-  that ag[t] already reaches (the env's compute_reward), and a sample left with none has no KL
-  term. In FetchPush most of ag[0..T] is the block's resting place, a goal s already holds.
+- The prior of Eq. (14) is computed in a fast form that approximates it: achieved goals of one
+  episode that agree within `--subgoal-merge-tol` are one mixture component weighted by its count
+  (a resting object gives a handful of components instead of T+1; bit-identical goals merge
+  exactly), the target actor runs only on those rows, in cache-sized chunks, in bfloat16 where
+  the hardware has it (`--prior-dtype`). The plain form is beside it and in the tests.
 - Neither actor loss has DDPG's action L2 penalty (the public code has none), so there is no
   `--action-l2` flag here; `ddpg_her.py` has one.
 """
@@ -43,7 +45,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field
 from datetime import timedelta
 from typing import Literal, Optional
 
@@ -54,7 +56,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
-import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
@@ -73,8 +74,7 @@ class Args:
     cuda: bool = False
     """if toggled, run the networks on the GPU when one is present"""
     capture_video: bool = False
-    """if toggled, save a GIF of the first test episode of each epoch to `runs/{run_name}/videos/`
-    (headless: uses MUJOCO_GL=egl unless MUJOCO_GL is set)"""
+    """if toggled, save a GIF of the first test episode of each epoch to `runs/{run_name}/videos/`"""
 
     env_id: str = "FetchPush-v4"
     """the id of the environment (`FetchPush-v2`/`-v3` are accepted as aliases of `-v4`)"""
@@ -83,18 +83,13 @@ class Args:
     n_cycles: int = 50
     """collect/update cycles per epoch"""
     num_envs: int = 20
-    """episodes collected per cycle, in parallel envs (20 gives the paper's 1000 episodes per epoch).
-    Under torchrun, per worker: a cycle collects WORLD_SIZE x num_envs episodes; Table 1's 16 workers
-    x 2 rollouts is `torchrun --nproc-per-node 16 gcqs.py --num-envs 2 --batch-size 256`"""
+    """episodes collected per cycle, in parallel envs (per worker under torchrun: docs/torchrun.md)"""
     n_batches: int = 40
     """gradient updates in one block; the target networks take a Polyak step after each block"""
     n_update_blocks: int = 1
-    """blocks of `n_batches` updates per cycle. 1 is the CPU form of the paper's code; its GPU runs,
-    which made the paper's curves, did T*num_envs//(2*n_batches)+1 = 13 blocks for Fetch"""
+    """blocks of `n_batches` updates per cycle (the paper's GPU runs: 13 for Fetch; README, "The update budget")"""
     batch_size: int = 1024
-    """minibatch size of one update (Table 1: 256 per worker with 16 workers; the single-process
-    code the paper builds on uses 1024). Under torchrun, per worker: each samples its own buffer and
-    the summed gradient covers WORLD_SIZE x batch_size samples"""
+    """minibatch size of one update (Table 1: 256 per worker with 16 workers; its base code: 1024)"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (stored as whole episodes)"""
     gamma: float = 0.98
@@ -114,46 +109,29 @@ class Args:
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
-    """the policy action that Eq. (12)'s BC term compares with the buffer action. mean: tanh(mu),
-    the fixed-variance Gaussian log-likelihood Eq. (12) reduces to; sigma is left to Q and the KL.
-    sample: tanh(u), u ~ pi, as the public code; its squared error carries sigma^2 and drives sigma
-    to 0 (log-std -3.6 after 19 FetchPush epochs), so Eq. (15)'s KL, ~ dmu^2 / sigma^2, outweighs
-    Q about 10:1 and holds the policy at g to the prior. FetchPush-v4, one block, seed 1: with
-    sample success stayed at the zero-action level for 20 epochs; with mean it passed 0.45 after
-    9,000 episodes (README, "Results")"""
+    """the action Eq. (12)'s BC term compares with the buffer's: tanh(mu), or a sample as the public
+    code (which drives sigma to 0; docs/results-fetchpush.md)"""
     step2_raw_goals: bool = False
-    """feed the desired goal g and the subgoals to the networks un-normalised in step 2 (Eqs. 14-15),
-    as the public code does (observations stay normalised). A defect, kept to test whether the
-    paper's curves depend on it: FetchPush goals have mean (1.37, 0.75, 0.42) m and std (0.10, 0.10,
-    0.04) m (the goal normaliser after a 20-epoch run), so un-normalised every g and subgoal reads
-    as nearly the same normalised goal, and the KL and Q of step 2 act at that one goal instead of
-    the episode's own"""
+    """feed g and the subgoals un-normalised to step 2 (Eqs. 14-15), as the public code does"""
     subgoals: Literal["all", "future", "ahead"] = "all"
-    """which of the episode's achieved goals are subgoals in the prior, Eq. (14), for the sample at
-    time t. all: ag[0..T] (the public code); future: ag[t+1..T] (the paper's "longer achieved
-    goals"); ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
+    """the subgoals of Eq. (14) for a sample at time t: all: ag[0..T] (public code); future: ag[t+1..T];
+    ahead: future less those ag[t] already reaches (module docstring)"""
     subgoal_fraction: float = 1.0
     """fraction of the allowed achieved goals (`--subgoals`) used as subgoals in the prior, Eq. (14) (D.1)"""
     subgoal_merge_tol: float = 1e-6
-    """achieved goals of one episode within this max-abs distance (raw goal units, metres for Fetch)
-    are one mixture component of the prior, weighted by their count. A resting object's stored
-    position jitters by float32 rounding (steps of 2e-9 to 3e-7 m seen here); 1e-6 m merges that and nothing a
-    policy can tell apart (Fetch success radius 0.05 m). 0: merge bit-identical goals only"""
+    """achieved goals of one episode within this max-abs distance (raw units) are one component of
+    the prior (1e-6 m: float32 jitter of a resting object); 0: bit-identical goals only"""
     prior_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """dtype of the prior's target-actor forward, Eq. (14) (the density itself is float32). auto:
-    bfloat16 where torch reports native support (a CUDA GPU with bf16, or a CPU with AVX512-BF16 /
-    AMX), float32 elsewhere; on 52,224 rows in 4096-row chunks, 40 ms against 134 ms in float32
-    with one thread here (AVX512-BF16 + AMX)"""
+    """dtype of the prior's target-actor forward, Eq. (14); auto: bfloat16 where the CPU / GPU has it
+    natively, float32 elsewhere (docs/speed.md)"""
     prior_chunk_rows: int = 4096
-    """rows per chunk of the prior's forward: 52,224 rows in one float32 forward took 254 ms
-    with one thread here, in 4096-row chunks 134 ms"""
+    """rows per chunk of the prior's forward (cache-sized chunks are faster: docs/speed.md)"""
     random_eps: float = 0.3
     """probability of a uniform random action during collection"""
     noise_eps: float = 0.2
     """std of the Gaussian exploration noise (times max action) during collection"""
     env_action_noise: float = 0.0
-    """std of Gaussian noise (times max action) added to every action before the env executes
-    it, in training and test episodes alike; the stored action is the chosen one (D.4)"""
+    """std of Gaussian noise (times max action) on every executed action, training and test (D.4)"""
     n_test_rollouts: int = 100
     """deterministic test episodes after each epoch"""
     eval_stochastic: bool = False
@@ -161,59 +139,20 @@ class Args:
     save_model: bool = True
     """save `checkpoint.pt` after every epoch and `best_model.pt` at the best eval success"""
     resume: Optional[str] = None
-    """path of a `checkpoint.pt` to continue from (its settings are kept; `--n-epochs` and
-    `--cuda` come from this command line)"""
+    """path of a `checkpoint.pt` to continue from (its settings are kept; `--n-epochs`, `--cuda` are this command's)"""
     evaluate: Optional[str] = None
     """path of a saved model or checkpoint: run the test episodes with it, log, train nothing"""
     dist_backend: Literal["auto", "gloo", "nccl"] = "auto"
-    """under torchrun, the torch.distributed backend. auto: nccl with `--cuda` where this worker sees
-    a GPU (one per LOCAL_RANK), gloo otherwise; every worker must pick the same"""
+    """under torchrun, the torch.distributed backend; auto: nccl with `--cuda` and a GPU per worker, else gloo"""
     dist_timeout_s: float = 600.0
-    """under torchrun, seconds a worker waits at the rendezvous or a collective before it stops with
-    an error (a dead worker's closed sockets are usually reported at once; rank 0 must save a
-    checkpoint within this time while the others wait)"""
+    """under torchrun, seconds a worker waits at the rendezvous or a collective before it stops"""
     sync_check_every: int = 100
-    """under torchrun, every this many updates check that all workers hold identical parameters and
-    stop if not (as baselines' MpiAdam checks every 100 steps); 0: only before each checkpoint"""
+    """under torchrun, check every this many updates that all workers hold identical parameters (0: at saves only)"""
 
 
 # ---------------------------------------------------------------------------------------------
 # Environments
-FETCH_ALIAS = re.compile(r"^(Fetch(?:Reach|Push|Slide|PickAndPlace)(?:Dense)?)-v[23]$")
-
-
-def resolve_env_id(env_id):
-    """Map the paper-era `-v2`/`-v3` Fetch ids to `-v4` (the only working version), with a notice."""
-    match = FETCH_ALIAS.match(env_id)
-    if match:
-        new_id = f"{match.group(1)}-v4"
-        print(f"notice: {env_id} is not registered in gymnasium-robotics 1.4; using {new_id}")
-        return new_id
-    return env_id
-
-
-def check_env_id(env_id):
-    """Exit with a clear message if `env_id` is unknown or not a goal-conditioned env."""
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.6)
-        hint = f" Closest registered ids: {', '.join(close)}." if close else ""
-        fail(f"--env-id {env_id!r} is not a registered environment.{hint}")
-    try:
-        env = gym.make(env_id)
-    except Exception as e:  # e.g. the mujoco-py based -v1 Fetch envs
-        fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
-    space, base = env.observation_space, env.unwrapped
-    env.close()
-    keys = {"observation", "achieved_goal", "desired_goal"}
-    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(
-        base, "compute_reward"
-    ):
-        fail(
-            f"--env-id {env_id!r} is not goal-conditioned: GCQS needs dict observations with keys "
-            f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3)."
-        )
-
-
+# Shared by gcqs.py, ddpg_her.py and wgcsl.py (tests/test_shared_pieces.py keeps them identical)
 def make_env(env_id, render=False):
     def thunk():
         return gym.make(env_id, render_mode="rgb_array" if render else None)
@@ -232,15 +171,6 @@ def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
     key = [seed, stream, rank] if rank > 0 else [seed, stream]
     envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
-
-
-def env_rng_states(envs):
-    return [env.unwrapped.np_random.bit_generator.state for env in envs.envs]
-
-
-def set_env_rng_states(envs, states):
-    for env, state in zip(envs.envs, states):
-        env.unwrapped.np_random.bit_generator.state = state
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,7 +210,7 @@ class Normalizer:
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer of whole episodes, `future` relabelling, subgoals
+# Replay buffer of whole episodes, `future` relabelling
 class ReplayBuffer:
     """Episodes of T steps: obs[T+1], ag[T+1], g[T], actions[T], in a ring of whole episodes;
     sg_rep[T+1] names each achieved goal's mixture component in the prior (`merge_subgoals`)."""
@@ -295,6 +225,10 @@ class ReplayBuffer:
             "sg_rep": np.zeros((self.capacity, T + 1), np.int32),
         }
         self.ptr, self.size = 0, 0
+
+    @property
+    def nbytes(self):
+        return sum(value.nbytes for value in self.data.values())
 
     def store(self, episodes):
         n = len(episodes["obs"])
@@ -346,12 +280,8 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
     }
 
 
-def step2_goal_input(goals, goal_norm, raw):
-    """The desired goals and subgoals as step 2 (Eqs. 14-15) feeds them to the networks:
-    normalised like every other input, or raw with `--step2-raw-goals` (the public code)."""
-    return goals if raw else goal_norm.normalize(goals)
-
-
+# ---------------------------------------------------------------------------------------------
+# Subgoals of the prior, Eq. (14)
 def merge_subgoals(ag, tol):
     """Mixture components of Eq. (14) with equal subgoals are the same Gaussian, so achieved goals
     of one episode that agree within `tol` (max-abs, raw scale) become one component. Each ag[t]
@@ -416,6 +346,12 @@ def distinct_subgoals(names):
     return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
 
 
+def step2_goal_input(goals, goal_norm, raw):
+    """The desired goals and subgoals as step 2 (Eqs. 14-15) feeds them to the networks:
+    normalised like every other input, or raw with `--step2-raw-goals` (the public code)."""
+    return goals if raw else goal_norm.normalize(goals)
+
+
 def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
     """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
     and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged)."""
@@ -444,7 +380,7 @@ def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
 
 
 # ---------------------------------------------------------------------------------------------
-# Networks
+# Networks and the prior
 LOG_STD_MIN, LOG_STD_MAX = -20, 2
 
 
@@ -528,9 +464,12 @@ def prior_forward(actor_target, x, dtype, chunk_rows):
 
 
 def prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight):
-    """Eq. (14) over distinct subgoals, weighted by their counts: log sum_j (c_j/K) N(u; mu_j, sigma_j),
-    which equals log (1/K) sum_k N(u; mu_k, sigma_k) over all K subgoals.
-    u: (B, A); prior_mu, prior_log_std: (R, A) rows of samples row_sample (R,) -> (B,)."""
+    """Eq. (14) over distinct subgoals, weighted by their counts: log sum_j (c_j/K) N(u; mu_j, sigma_j).
+    It equals log (1/K) sum_k N(u; mu_k, sigma_k) over all K subgoals where merged subgoals are equal,
+    and approximates it where `--subgoal-merge-tol` merges goals that differ (by up to the tolerance).
+    u: (B, A); prior_mu, prior_log_std: (R, A) rows of samples row_sample (R,) -> (B,).
+    Eq. (14) as written, for subgoals sg (B, K, goal_dim), mu_k, log_std_k = actor_target(s, sg_k):
+        torch.logsumexp(gaussian_log_prob(u[:, None], mu_k, log_std_k), dim=1) - math.log(K)"""
     log_probs = gaussian_log_prob(u[row_sample], prior_mu, prior_log_std) + row_log_weight  # (R,)
     return segment_logsumexp(log_probs, row_sample, u.shape[0])
 
@@ -577,10 +516,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         y = torch.clamp(batch["reward"] + args.gamma * q_next, -1.0 / (1.0 - args.gamma), 0.0)
     q = critic(x, batch["action"])  # (2, B)
     critic_loss = 0.5 * ((q - y) ** 2).mean(1).sum()
-    critic_optimizer.zero_grad()
-    critic_loss.backward()
-    all_reduce_grads(critic)
-    critic_optimizer.step()
+    optimizer_step(critic_optimizer, critic_loss, critic)
 
     critic.requires_grad_(False)  # actor steps need dQ/da only
     # Algorithm 1, line 11 / Eq. (12): Q-BC on relabelled goals g'
@@ -588,10 +524,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     a_pi = torch.tanh(mu + log_std.exp() * torch.randn_like(mu))
     a_bc = torch.tanh(mu) if args.bc_action == "mean" else a_pi  # log pi(a|s,g') at a fixed variance
     q_bc_loss = args.bc_coef * ((a_bc - batch["action"]) ** 2).mean() - critic(x, a_pi).min(0).values.mean()
-    actor_optimizer.zero_grad()
-    q_bc_loss.backward()
-    all_reduce_grads(actor)
-    actor_optimizer.step()
+    optimizer_step(actor_optimizer, q_bc_loss, actor)
 
     # Algorithm 1, line 13 / Eqs. (14)-(15): on the desired goal g, stay close to the subgoal prior
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
@@ -609,10 +542,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     else:
         kl = torch.zeros_like(u[:, 0])
     kl_loss = (args.beta * kl - critic(x_g, torch.tanh(u)).min(0).values).mean()
-    actor_optimizer.zero_grad()
-    kl_loss.backward()
-    all_reduce_grads(actor)
-    actor_optimizer.step()
+    optimizer_step(actor_optimizer, kl_loss, actor)
     critic.requires_grad_(True)
 
     return {
@@ -686,10 +616,231 @@ def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, fram
 
 
 # ---------------------------------------------------------------------------------------------
-# Input checks, checkpoints
-def fail(message):
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
+# Training, Algorithm 1
+def main(args):
+    args, ckpt, rank, world_size, run_name, run_dir = prepare(args)  # input checks, --resume, torchrun
+    seed = rank_seed(args.seed, rank)  # each worker explores on its own
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    rng = np.random.default_rng(seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
+
+    eval_envs = make_vec_env(args.env_id, min(args.n_test_rollouts, 20), args.seed, 1, args.capture_video, rank)
+    T = eval_envs.envs[0].spec.max_episode_steps
+    compute_reward = eval_envs.envs[0].unwrapped.compute_reward
+    space = eval_envs.single_observation_space
+    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
+    act_dim = eval_envs.single_action_space.shape[0]
+    check_buffer_size(args, T)
+
+    # Algorithm 1, lines 1-2: replay buffer, policy and value networks with their targets
+    actor = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    critic = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    obs_norm, goal_norm = Normalizer(obs_dim), Normalizer(goal_dim)
+    if args.evaluate is not None:
+        return evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device)
+    envs = make_vec_env(args.env_id, args.num_envs, args.seed, 0, rank=rank)
+    actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
+
+    run = Run(args, run_name, run_dir, rank, world_size, rng, device, envs, eval_envs, own={"buffer": buffer},
+              saved={"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
+                     "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
+                     "obs_norm": obs_norm, "goal_norm": goal_norm})
+    state = restore(run, ckpt)
+    writer = open_logs(run, state)
+    print(f"{SCRIPT} on {args.env_id}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, "
+          f"device {device}, prior {str(prior_dtype).replace('torch.', '')}, output {run_dir}")
+    for epoch in range(state.epoch, args.n_epochs):  # Algorithm 1, line 3
+        log = EpochLog(T, state)
+        for cycle in range(args.n_cycles):
+            # Algorithm 1, lines 4-5: sample desired goals, collect trajectories with pi, store them
+            t0 = time.time()
+            episodes, success, _ = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
+            buffer.store(episodes)
+            log.add_episodes(buffer, success)
+            state.episodes += args.num_envs * world_size  # every worker collected as many
+            state.env_steps += args.num_envs * T * world_size
+            # normalisers from a relabelled sample of the new episodes
+            sample = relabel_future(episodes, args.num_envs * T, args.relabel_ratio, compute_reward, rng)
+            obs_norm.update(sample["obs"])
+            goal_norm.update(sample["goal"])
+            log.rollout_s += time.time() - t0
+
+            # Algorithm 1, line 6
+            t0 = time.time()
+            for block in range(args.n_update_blocks):
+                for _ in range(args.n_batches):
+                    # Algorithm 1, lines 7-8: a minibatch relabelled with future achieved goals, and
+                    # Eq. (14)'s subgoals (`--subgoals`): draw the fraction, then merge repeated ones
+                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
+                                                         goal_norm, rng, device)
+                    # Algorithm 1, lines 9-13
+                    losses = update(batch, subgoals, actor, actor_target, critic, critic_target,
+                                    actor_optimizer, critic_optimizer, args, prior_dtype)
+                    log.add_update(losses, subgoals, sample)
+                    sync_check(run, state.updates + log.n_updates)
+                # Algorithm 1, line 14: soft update of the target networks
+                soft_update(actor_target, actor, args.polyak)
+                soft_update(critic_target, critic, args.polyak)
+            log.update_s += time.time() - t0
+            report_cycle(run, state, log, epoch, cycle)
+        state.updates += log.n_updates
+
+        # test episodes with the deterministic policy, then the epoch's log and checkpoint
+        success_rate, lengths, eval_s = run_evaluation(run, epoch, T, actor, obs_norm, goal_norm)
+        state.epoch = epoch + 1
+        log_epoch(run, writer, state, log, success_rate, lengths, eval_s)
+        save_checkpoint(run, state, success_rate)
+        if rank == 0:
+            write_progress(os.path.join(run_dir, "progress.csv"), state.rows)
+    finish(run, writer)
+
+
+# =============================================================================================
+# Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
+# =============================================================================================
+class EpochLog:
+    """What one epoch's log rows average: losses, subgoal and relabel statistics, time per phase."""
+
+    def __init__(self, T, state):
+        self.T, self.losses, self.n_updates, self.train_successes = T, {}, 0, []
+        self.distinct, self.prior_rows, self.offset_counts = 0, 0, np.zeros(T + 1, np.int64)
+        self.rollout_s = self.update_s = 0.0
+        self.start_step, self.start_time = state.env_steps, time.time()
+
+    def add_episodes(self, buffer, success):
+        n = len(success)
+        stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, n + 1)) % buffer.capacity]
+        self.distinct += int((stored == np.arange(self.T + 1)).sum())  # components of the new episodes
+        self.train_successes.extend(success)
+
+    def add_update(self, losses, subgoals, sample):
+        for key, value in losses.items():
+            self.losses[key] = self.losses.get(key, 0.0) + value
+        self.n_updates += 1
+        self.prior_rows += len(subgoals["row_sample"])
+        self.offset_counts += np.bincount(sample["offset"], minlength=self.T + 1)
+
+
+def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
+    """One row of progress.csv, the TensorBoard scalars and histograms, one line on the console."""
+    args, step, T = run.args, state.epoch, log.T
+    means = {key: float(value) / log.n_updates for key, value in log.losses.items()}
+    row = {"epoch": step, "episodes": state.episodes, "env_steps": state.env_steps, "updates": state.updates,
+           "success_rate": success_rate, "train_success_rate": mean_over_ranks(float(np.mean(log.train_successes))),
+           **means, "distinct_subgoals": round(log.distinct / (args.n_cycles * args.num_envs), 3),
+           "prior_rows": round(log.prior_rows / log.n_updates, 1), "wall_s": round(time.time() - run.start_time, 2),
+           "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
+    state.rows.append(row)
+    writer.add_scalar("eval/success_rate", success_rate, step)
+    writer.add_scalar("train/success_rate", row["train_success_rate"], step)
+    for key in ("critic_loss", "q_bc_loss", "kl_loss"):
+        writer.add_scalar(f"losses/{key}", means[key], step)
+    writer.add_scalar("losses/kl_estimate", means["kl"], step)
+    writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
+    writer.add_scalar("losses/mean_q", means["mean_q"], step)
+    writer.add_scalar("policy/log_std", means["log_std"], step)
+    writer.add_scalar("policy/abs_action", means["abs_action"], step)
+    writer.add_scalar("prior/distinct_subgoals_per_episode", row["distinct_subgoals"], step)
+    writer.add_scalar("prior/rows_per_update", row["prior_rows"], step)
+    writer.add_scalar("charts/SPS", int(state.env_steps / (time.time() - run.start_time)), step)
+    writer.add_scalar("charts/episodes", state.episodes, step)
+    writer.add_scalar("charts/env_steps", state.env_steps, step)
+    for key in ("rollout_s", "update_s", "eval_s"):
+        writer.add_scalar(f"time/{key}", row[key], step)
+    offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
+    if len(offsets):
+        writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
+    if len(lengths):  # Fig. 6: lengths of successful test episodes
+        writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
+    show_progress(f"epoch {step}/{args.n_epochs} | episodes {state.episodes} | env_steps {state.env_steps} | "
+                  f"success_rate {success_rate:.3f} | wall {row['wall_s']:.0f}s (rollout {log.rollout_s:.0f}s, "
+                  f"update {log.update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
+
+
+def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
+    """Test episodes after an epoch (GIF of the first with `--capture-video`): success over all workers."""
+    t0 = time.time()
+    frames = [] if run.args.capture_video else None
+    success_rate, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng,
+                                            run.device, frames)
+    success_rate = mean_over_ranks(success_rate)
+    if frames:
+        imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=40, loop=0)
+    return success_rate, lengths, time.time() - t0
+
+
+def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device):
+    """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
+    actor.load_state_dict(ckpt["actor"])
+    obs_norm.load_state_dict(ckpt["obs_norm"])
+    goal_norm.load_state_dict(ckpt["goal_norm"])
+    writer = SummaryWriter(run_dir)
+    frames = [] if args.capture_video else None
+    success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+    writer.add_scalar("eval/success_rate", success_rate, ckpt.get("epoch", 0))
+    if len(lengths):
+        writer.add_histogram("eval/successful_episode_length", lengths, ckpt.get("epoch", 0),
+                             bins=np.arange(0.5, T + 1.5))
+    with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
+        f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
+                f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
+    if frames:
+        imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=40, loop=0)
+    print(f"evaluate {args.evaluate}: success_rate {success_rate:.3f} over {args.n_test_rollouts} "
+          f"test episodes on {args.env_id} (written to {run_dir})")
+    writer.close()
+    eval_envs.close()
+
+
+def prepare(args):
+    """Check the command line, then settle the run's settings: `--resume` takes the checkpoint's
+    (except --n-epochs, --cuda, --capture-video and the torchrun flags), `--evaluate` the saved
+    env and width. Joins torchrun's group; names the run and makes its folder. Ctrl-C ends it."""
+    validate_args(args)
+    ckpt = None
+    if args.resume is not None and args.evaluate is not None:
+        fail("--resume and --evaluate exclude each other: give one.")
+    rank, world_size = init_distributed(args)  # (0, 1) in a plain run
+    if args.resume is not None:
+        ckpt = load_checkpoint(args.resume, "--resume")
+        keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
+                "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
+                "dist_timeout_s": args.dist_timeout_s}
+        args = Args(**{**ckpt["args"], **keep})
+        validate_args(args)
+        check_resume(args, ckpt, world_size)
+    elif args.evaluate is not None:
+        ckpt = load_checkpoint(args.evaluate, "--evaluate")
+        args.env_id = ckpt["args"]["env_id"]
+        args.hidden_dim = ckpt["args"]["hidden_dim"]
+    args.env_id = resolve_env_id(args.env_id)
+    check_env_id(args.env_id)
+
+    if args.resume is not None:
+        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
+    else:
+        tag = "eval" if args.evaluate is not None else args.exp_name
+        run_name = broadcast_object(f"{args.env_id}__{tag}__{args.seed}__{int(time.time())}")
+        run_dir = os.path.join("runs", run_name)
+    if rank == 0:  # only rank 0 writes
+        os.makedirs(run_dir, exist_ok=True)
+    args.capture_video = args.capture_video and rank == 0
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+    stop_on_ctrl_c(args, run_dir, rank)
+    return args, ckpt, rank, world_size, run_name, run_dir
 
 
 def validate_args(args):
@@ -719,6 +870,230 @@ def validate_args(args):
         fail(f"--sync-check-every must be >= 0 (0: only before each checkpoint), got {args.sync_check_every}.")
 
 
+PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
+                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "kl_fraction", "mean_q", "log_std",
+                    "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
+
+
+# Shared by gcqs.py, ddpg_her.py and wgcsl.py (tests/test_shared_pieces.py keeps them identical)
+FETCH_ALIAS = re.compile(r"^(Fetch(?:Reach|Push|Slide|PickAndPlace)(?:Dense)?)-v[23]$")
+
+
+def resolve_env_id(env_id):
+    """Map the paper-era `-v2`/`-v3` Fetch ids to `-v4` (the only working version), with a notice."""
+    match = FETCH_ALIAS.match(env_id)
+    if match:
+        new_id = f"{match.group(1)}-v4"
+        print(f"notice: {env_id} is not registered in gymnasium-robotics 1.4; using {new_id}")
+        return new_id
+    return env_id
+
+
+def check_env_id(env_id):
+    """Exit with a clear message if `env_id` is unknown or not a goal-conditioned env."""
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.6)
+        hint = f" Closest registered ids: {', '.join(close)}." if close else ""
+        fail(f"--env-id {env_id!r} is not a registered environment.{hint}")
+    try:
+        env = gym.make(env_id)
+    except Exception as e:  # e.g. the mujoco-py based -v1 Fetch envs
+        fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
+    space, base = env.observation_space, env.unwrapped
+    env.close()
+    keys = {"observation", "achieved_goal", "desired_goal"}
+    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(
+        base, "compute_reward"
+    ):
+        fail(
+            f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
+            f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3)."
+        )
+
+
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py and antmaze_gcqs.py (tests/test_shared_pieces.py keeps them identical)
+@dataclass
+class Run:
+    """What the steps of a run below share: settings, where it writes, this worker, its RNG and envs,
+    `saved` (networks, optimisers, normalisers; rank 0's copy is every worker's) and `own` (each
+    worker's own buffers) for checkpoints."""
+    args: object
+    run_name: str
+    run_dir: str
+    rank: int
+    world_size: int
+    rng: np.random.Generator
+    device: torch.device
+    envs: object
+    eval_envs: object
+    own: dict
+    saved: dict
+    start_time: float = 0.0  # the clock at epoch 0 (earlier than this process for a resumed run)
+    first_epoch: int = 0  # the first epoch this process runs
+
+    def networks(self):
+        return [module for module in self.saved.values() if isinstance(module, nn.Module)]
+
+
+@dataclass
+class RunState:
+    """The counters a checkpoint carries: epochs done, episodes, env steps, updates, the best test
+    success so far (for best_model.pt), wall time, and the progress rows."""
+    epoch: int = 0
+    episodes: int = 0
+    env_steps: int = 0
+    updates: int = 0
+    best_success: float = -1.0
+    wall_s: float = 0.0
+    rows: list = field(default_factory=list)
+
+
+def optimizer_step(optimizer, loss, module):
+    """zero_grad, backward, the gradients summed over torchrun workers (nothing in a plain run), step."""
+    optimizer.zero_grad()
+    loss.backward()
+    all_reduce_grads(module)
+    optimizer.step()
+
+
+def restore(run, ckpt):
+    """A fresh RunState, or (`--resume`) the checkpoint's networks, this worker's own buffers and RNG
+    states, and its counters."""
+    if ckpt is None:
+        state = RunState()
+    else:
+        for name, module in run.saved.items():
+            module.load_state_dict(ckpt[name])
+        own = ckpt if run.rank == 0 else ckpt["ranks"][run.rank - 1]  # this worker's buffer and RNG states
+        for name, part in run.own.items():
+            part.load_state_dict(own[name])
+        random.setstate(own["python_rng"])
+        run.rng.bit_generator.state = own["numpy_rng"]
+        torch.set_rng_state(own["torch_rng"])
+        if own.get("cuda_rng") and run.device.type == "cuda":
+            torch.cuda.set_rng_state_all(own["cuda_rng"])
+        set_env_rng_states(run.envs, own["env_rng"])
+        set_env_rng_states(run.eval_envs, own["eval_env_rng"])
+        state = RunState(ckpt["epoch"], ckpt["episodes"], ckpt["env_steps"], ckpt["updates"], ckpt["best_success"],
+                         ckpt["wall_s"], ckpt["progress"])
+        print(f"resuming {run.run_name} after epoch {state.epoch} (settings from the checkpoint)")
+    run.start_time, run.first_epoch = time.time() - state.wall_s, state.epoch
+    return state
+
+
+def open_logs(run, state):
+    """The TensorBoard writer (rank 0 only; a resumed run's events past its checkpoint are purged)
+    with the settings as a text table, and progress.csv as far as the checkpoint."""
+    if run.rank != 0:
+        return SilentWriter()
+    writer = SummaryWriter(run.run_dir, purge_step=state.epoch if run.args.resume is not None else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+        "\n".join([f"|{key}|{value}|" for key, value in vars(run.args).items()])))
+    write_progress(os.path.join(run.run_dir, "progress.csv"), state.rows)
+    return writer
+
+
+def save_checkpoint(run, state, success_rate):
+    """After an epoch (`--save-model`): best_model.pt (actor, normalisers) at a new best test success,
+    and checkpoint.pt with all a resume needs, every worker's own part included. Rank 0 writes both,
+    each to a temporary file renamed over the old one."""
+    if not run.args.save_model:
+        return
+    check_in_sync(run.networks(), f"before saving epoch {state.epoch}")
+    own = {**{name: part.state_dict() for name, part in run.own.items()}, "python_rng": random.getstate(),
+           "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+           "cuda_rng": torch.cuda.get_rng_state_all() if run.device.type == "cuda" else [],
+           "env_rng": env_rng_states(run.envs), "eval_env_rng": env_rng_states(run.eval_envs)}
+    others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
+    if run.rank != 0:
+        return
+    model = {"script": SCRIPT, "args": asdict(run.args), "run_name": run.run_name, "epoch": state.epoch,
+             **{name: run.saved[name].state_dict() for name in ("actor", "obs_norm", "goal_norm")},
+             "success_rate": success_rate}
+    if success_rate > state.best_success:
+        state.best_success = success_rate
+        save_atomic(model, os.path.join(run.run_dir, "best_model.pt"))
+    save_atomic({**model, **{name: module.state_dict() for name, module in run.saved.items()}, **own,
+                 "world_size": run.world_size, "ranks": others, "episodes": state.episodes,
+                 "env_steps": state.env_steps, "updates": state.updates, "best_success": state.best_success,
+                 "wall_s": time.time() - run.start_time, "progress": state.rows},
+                os.path.join(run.run_dir, "checkpoint.pt"))
+
+
+def report_cycle(run, state, log, epoch, cycle):
+    """After each cycle: stop on a non-finite loss, the time estimate after the first, a progress line."""
+    args = run.args
+    for key, value in log.losses.items():
+        if not torch.isfinite(value):
+            fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
+                 f"checkpoint is {os.path.join(run.run_dir, 'checkpoint.pt')}.")
+    if cycle == 0 and epoch == run.first_epoch:
+        show_progress(time_estimate(log.rollout_s, log.update_s, log.n_updates, args, args.n_epochs - epoch), final=True)
+    if sys.stdout.isatty() or (cycle + 1) % max(1, args.n_cycles // 5) == 0:
+        sps = int((state.env_steps - log.start_step) / (time.time() - log.start_time))
+        show_progress(f"epoch {epoch + 1}/{args.n_epochs} cycle {cycle + 1}/{args.n_cycles} "
+                      f"episodes {state.episodes} SPS {sps}")
+
+
+def sync_check(run, n_updates):
+    """Under torchrun, every `--sync-check-every` updates: all workers must hold identical parameters."""
+    if run.args.sync_check_every and n_updates % run.args.sync_check_every == 0:
+        check_in_sync(run.networks(), f"after update {n_updates}")
+
+
+def finish(run, writer):
+    run.envs.close()
+    run.eval_envs.close()
+    writer.close()
+    if distributed():
+        dist.destroy_process_group()
+
+
+def stop_on_ctrl_c(args, run_dir, rank):
+    """Ctrl-C ends the run with one line: where its last checkpoint is and how to continue it."""
+    def stop(signum, frame):
+        if rank == 0:
+            path = os.path.join(run_dir, "checkpoint.pt")
+            if os.path.exists(path):
+                how = f"the last checkpoint is {path}; continue with: python {SCRIPT}.py --resume {path}"
+                how += f" --n-epochs {args.n_epochs}"
+            else:
+                how = "no checkpoint was written yet (one is written after each epoch with --save-model)"
+            print(f"\nstopped by Ctrl-C: {how}", file=sys.stderr, flush=True)
+        raise SystemExit(130)
+
+    signal.signal(signal.SIGINT, stop)
+
+
+def check_resume(args, ckpt, world_size):
+    if ckpt.get("world_size", 1) != world_size:
+        saved = ckpt.get("world_size", 1)
+        how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
+        fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
+             f"state; this run has {world_size}. Resume it with {how}.")
+    if args.n_epochs <= ckpt["epoch"]:
+        fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
+
+
+def check_buffer_size(args, T):
+    if args.evaluate is None and args.buffer_size < T * args.num_envs:
+        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
+
+
+def fail(message):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def env_rng_states(envs):
+    return [env.unwrapped.np_random.bit_generator.state for env in envs.envs]
+
+
+def set_env_rng_states(envs, states):
+    for env, state in zip(envs.envs, states):
+        env.unwrapped.np_random.bit_generator.state = state
+
+
 def load_checkpoint(path, flag):
     """Load a file written by this script (weights_only=True) or exit with a clear message."""
     if not os.path.isfile(path):
@@ -743,11 +1118,6 @@ def save_atomic(obj, path):
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-
-
-PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
-                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "kl_fraction", "mean_q", "log_std",
-                    "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
 
 
 def write_progress(path, rows):
@@ -780,64 +1150,54 @@ def show_progress(text, final=False):
         print(text, flush=True)
 
 
-# ---------------------------------------------------------------------------------------------
-# Many workers under torchrun: the baselines' MPI scheme (one env set, buffer and exploration per
-# worker; parameters broadcast once, gradients summed, normaliser sums summed) on torch.distributed
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py and antmaze_gcqs.py (tests/test_shared_pieces.py keeps them identical)
+# Many workers under torchrun (docs/torchrun.md): one env set, buffer and exploration per worker;
+# rank 0's parameters broadcast once, gradients and normaliser sums summed. A plain run starts no group.
 def init_distributed(args):
-    """Join torchrun's process group when it set RANK, WORLD_SIZE and LOCAL_RANK and return
-    (rank, world_size); a plain run starts no group and returns (0, 1). Ranks other than 0 print
-    nothing to stdout (their errors still go to stderr)."""
+    """(rank, world_size), joining torchrun's group where it set RANK, WORLD_SIZE, LOCAL_RANK; (0, 1) in a plain run."""
     names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
-    found = [name in os.environ for name in names]
-    if not any(found):
+    if not any(name in os.environ for name in names):
         return 0, 1
-    if not all(found):
+    if not all(name in os.environ for name in names):
         fail(f"only some of torchrun's {', '.join(names)} are set: start the script with torchrun or plain python.")
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
-    backend = args.dist_backend
-    if backend == "auto":
-        backend = "nccl" if args.cuda and torch.cuda.device_count() > local_rank else "gloo"
+    gpus = torch.cuda.device_count()
+    backend = ("nccl" if args.cuda and gpus > local_rank else "gloo") if args.dist_backend == "auto" else args.dist_backend
     if backend == "nccl":
-        if torch.cuda.device_count() <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {torch.cuda.device_count()} "
-                 f"GPU(s); nccl needs one per worker (use --dist-backend gloo).")
+        if gpus <= local_rank:
+            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
         dist.init_process_group(backend, timeout=timedelta(seconds=args.dist_timeout_s))
     except Exception as e:
         fail(f"rank {rank}: the rendezvous of {world_size} workers failed within --dist-timeout-s "
-             f"{args.dist_timeout_s:g} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}).")
+             f"{args.dist_timeout_s:g} ({type(e).__name__}: {(str(e) or ' ').splitlines()[0]}).")
 
-    def lost_worker(kind, error, trace):
-        # a peer that died shows as a DistError, or from gloo as a RuntimeError naming its transport
-        if not (isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error))):
-            return sys.__excepthook__(kind, error, trace)
-        print(f"error: rank {rank}: lost contact with the other workers ({type(error).__name__}: "
-              f"{str(error).splitlines()[0] if str(error) else ''}); stopping. The last checkpoint.pt is intact.",
-              file=sys.stderr)
+    def stop(why):  # checkpoints are written to a temporary file and renamed: none is left half-written
+        print(f"error: rank {rank}: {why}; stopping. The last checkpoint.pt is intact.", file=sys.stderr, flush=True)
         os._exit(2)
 
-    def stopped():  # torchrun ends every worker with SIGTERM when one of them fails
+    def lost_worker(kind, error, trace):  # a dead peer shows as a DistError, or from gloo as a RuntimeError
+        if isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error)):
+            stop(f"lost contact with the other workers ({kind.__name__}: {(str(error) or ' ').splitlines()[0]})")
+        sys.__excepthook__(kind, error, trace)
+
+    def stopped():  # torchrun's SIGTERM when another worker ends; a thread, as a blocked collective may not return
         signal.sigwait({signal.SIGTERM})
-        print(f"error: rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
-              f"the last checkpoint.pt is intact.", file=sys.stderr, flush=True)
-        os._exit(2)  # checkpoints are written to a temporary file and renamed: none is left half-written
+        stop("stopped by torchrun (another worker ended, see torchrun's message)")
 
     sys.excepthook = lost_worker
-    # A Python signal handler would run only once the main thread leaves a blocking collective (a
-    # dead peer's may not return before torchrun's SIGKILL), so a thread waits for the signal instead
     threading.Thread(target=stopped, daemon=True).start()
     if rank > 0:
-        sys.stdout = open(os.devnull, "w")
+        sys.stdout = open(os.devnull, "w")  # only rank 0 prints (errors still go to stderr)
     return rank, world_size
 
 
-def rank_seed(seed, rank):
-    """This worker's seed of python, numpy and torch, from SeedSequence([seed, 2, rank]) (stream 2,
-    beside the envs' 0 and 1); rank 0 (and a plain run) keeps `seed` itself."""
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
     return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
 
 
@@ -845,71 +1205,45 @@ def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def backend_device():
-    """Where the collectives take tensors: the GPU for nccl, the CPU for gloo."""
-    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
-
-
-def broadcast_parameters(*modules):
-    """Rank 0's parameters and buffers on every rank (the same initial networks everywhere)."""
-    if not distributed():
-        return
-    tensors = [t for module in modules for t in [*module.parameters(), *module.buffers()]]
-    flat = torch.cat([t.detach().flatten() for t in tensors]).to(backend_device())
-    dist.broadcast(flat, src=0)
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+    flat = torch.cat([t.detach().flatten() for t in tensors])
+    flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
+    op(flat)
     with torch.no_grad():
         for t, value in zip(tensors, flat.split([t.numel() for t in tensors])):
             t.copy_(value.view_as(t))
 
 
-def all_reduce_grads(module):
-    """Sum each gradient over all ranks before the optimiser step, as the baselines' MPI Allreduce
-    (SUM); with Adam a sum and a mean differ only in eps. Nothing in a plain run."""
-    if not distributed():
-        return
-    grads = [p.grad for p in module.parameters() if p.grad is not None]
-    flat = torch.cat([g.flatten() for g in grads]).to(backend_device())
-    dist.all_reduce(flat)
-    for g, value in zip(grads, flat.split([g.numel() for g in grads])):
-        g.copy_(value.view_as(g))
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    if distributed():
+        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
 
 
-def sum_over_ranks(*values):
-    """Elementwise sums of numbers or float64 arrays over all ranks, in one collective; an int stays
-    an int. A plain run returns them unchanged."""
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    if distributed():
+        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
+
+
+def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
-    parts = [np.asarray(value, np.float64) for value in values]
-    flat = torch.from_numpy(np.concatenate([part.ravel() for part in parts])).to(backend_device())
-    dist.all_reduce(flat)
-    flat = flat.cpu().numpy()
-    sums, start = [], 0
-    for value, part in zip(values, parts):
-        total = flat[start: start + part.size].reshape(part.shape)
-        sums.append(int(round(float(total))) if isinstance(value, int) else total)
-        start += part.size
-    return tuple(sums)
+    parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
+    flat_collective(parts, dist.all_reduce)
+    return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
 
 
 def mean_over_ranks(value):
-    """The mean of a number over all ranks (each rank's test success, over equal episode counts)."""
-    if not distributed():
-        return value
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size()
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
-def broadcast_object(obj):
-    """Rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)."""
-    if not distributed():
-        return obj
+def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
     box = [obj]
-    dist.broadcast_object_list(box, src=0)
+    if distributed():
+        dist.broadcast_object_list(box, src=0)
     return box[0]
 
 
-def gather_rank_states(state):
-    """Rank 0 gets the list of every other rank's own state (buffer, RNG states), in rank order,
-    to store in its checkpoint; the other ranks get None. A plain run has no other ranks: []."""
+def gather_rank_states(state):  # rank 0 gets every other rank's own state in rank order, others None; plain: []
     if not distributed():
         return []
     states = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
@@ -917,285 +1251,21 @@ def gather_rank_states(state):
     return states[1:] if states is not None else None
 
 
-def check_in_sync(modules, where):
-    """Drift check: every parameter must be bitwise equal on all ranks (elementwise min == max over
-    ranks, two collectives); stop every rank with a clear error if not."""
-    if not distributed():
-        return
-    flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()]).to(backend_device())
-    low, high = flat.clone(), flat.clone()
-    dist.all_reduce(low, dist.ReduceOp.MIN)
-    dist.all_reduce(high, dist.ReduceOp.MAX)
-    differ = int((low != high).sum())
-    if differ:
-        fail(f"rank {dist.get_rank()}: {differ} of {flat.numel()} parameters differ across the "
-             f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
+def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
+    if distributed():
+        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        high = low.clone()
+        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
+        if differ := int((low != high).sum()):
+            fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
+                 f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 
 
-class SilentWriter:
-    """The TensorBoard writer of ranks other than 0: only rank 0 writes."""
-
+class SilentWriter:  # the TensorBoard writer of ranks other than 0: only rank 0 writes
     def __getattr__(self, name):
         return lambda *args, **kwargs: None
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    validate_args(args)
-    ckpt = None
-    if args.resume is not None and args.evaluate is not None:
-        fail("--resume and --evaluate exclude each other: give one.")
-    rank, world_size = init_distributed(args)  # (0, 1) in a plain run
-    if args.resume is not None:
-        ckpt = load_checkpoint(args.resume, "--resume")
-        keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
-                "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
-                "dist_timeout_s": args.dist_timeout_s}
-        args = Args(**{**ckpt["args"], **keep})
-        validate_args(args)
-        if ckpt.get("world_size", 1) != world_size:
-            saved = ckpt.get("world_size", 1)
-            how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
-            fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
-                 f"state; this run has {world_size}. Resume it with {how}.")
-        if args.n_epochs <= ckpt["epoch"]:
-            fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
-    elif args.evaluate is not None:
-        ckpt = load_checkpoint(args.evaluate, "--evaluate")
-        args.env_id = ckpt["args"]["env_id"]
-        args.hidden_dim = ckpt["args"]["hidden_dim"]
-    args.env_id = resolve_env_id(args.env_id)
-    check_env_id(args.env_id)
-
-    if args.resume is not None:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
-    else:
-        tag = "eval" if args.evaluate is not None else args.exp_name
-        run_name = broadcast_object(f"{args.env_id}__{tag}__{args.seed}__{int(time.time())}")
-        run_dir = os.path.join("runs", run_name)
-    if rank == 0:  # only rank 0 writes
-        os.makedirs(run_dir, exist_ok=True)
-    args.capture_video = args.capture_video and rank == 0
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
-
-    seed = rank_seed(args.seed, rank)  # each worker explores on its own
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    rng = np.random.default_rng(seed)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
-
-    eval_envs = make_vec_env(args.env_id, min(args.n_test_rollouts, 20), args.seed, 1, args.capture_video, rank)
-    T = eval_envs.envs[0].spec.max_episode_steps
-    compute_reward = eval_envs.envs[0].unwrapped.compute_reward
-    space = eval_envs.single_observation_space
-    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim = eval_envs.single_action_space.shape[0]
-    if args.evaluate is None and args.buffer_size < T * args.num_envs:
-        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
-
-    # Algorithm 1, lines 1-2: replay buffer, policy and value networks with their targets
-    actor = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    critic = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    obs_norm, goal_norm = Normalizer(obs_dim), Normalizer(goal_dim)
-
-    if args.evaluate is not None:
-        actor.load_state_dict(ckpt["actor"])
-        obs_norm.load_state_dict(ckpt["obs_norm"])
-        goal_norm.load_state_dict(ckpt["goal_norm"])
-        writer = SummaryWriter(run_dir)
-        frames = [] if args.capture_video else None
-        success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
-        writer.add_scalar("eval/success_rate", success_rate, ckpt.get("epoch", 0))
-        if len(lengths):
-            writer.add_histogram("eval/successful_episode_length", lengths, ckpt.get("epoch", 0),
-                                 bins=np.arange(0.5, T + 1.5))
-        with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
-            f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
-                    f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
-        if frames:
-            imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=40, loop=0)
-        print(f"evaluate {args.evaluate}: success_rate {success_rate:.3f} over {args.n_test_rollouts} "
-              f"test episodes on {args.env_id} (written to {run_dir})")
-        writer.close()
-        sys.exit(0)
-
-    envs = make_vec_env(args.env_id, args.num_envs, args.seed, 0, rank=rank)
-    actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
-    actor_target.load_state_dict(actor.state_dict())
-    critic_target.load_state_dict(critic.state_dict())
-    networks = [actor, critic, actor_target, critic_target]  # what the drift check compares
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
-    buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
-
-    start_epoch, episodes_seen, global_step, updates_done, best_success, elapsed, rows = 0, 0, 0, 0, -1.0, 0.0, []
-    if ckpt is not None:
-        for name, module in [("actor", actor), ("critic", critic), ("actor_target", actor_target),
-                             ("critic_target", critic_target), ("actor_optimizer", actor_optimizer),
-                             ("critic_optimizer", critic_optimizer), ("obs_norm", obs_norm),
-                             ("goal_norm", goal_norm)]:
-            module.load_state_dict(ckpt[name])
-        own = ckpt if rank == 0 else ckpt["ranks"][rank - 1]  # this worker's buffer and RNG states
-        buffer.load_state_dict(own["buffer"])
-        random.setstate(own["python_rng"])
-        rng.bit_generator.state = own["numpy_rng"]
-        torch.set_rng_state(own["torch_rng"])
-        if own["cuda_rng"] and device.type == "cuda":
-            torch.cuda.set_rng_state_all(own["cuda_rng"])
-        set_env_rng_states(envs, own["env_rng"])
-        set_env_rng_states(eval_envs, own["eval_env_rng"])
-        start_epoch, episodes_seen, global_step = ckpt["epoch"], ckpt["episodes"], ckpt["env_steps"]
-        updates_done, best_success, elapsed, rows = ckpt["updates"], ckpt["best_success"], ckpt["wall_s"], ckpt["progress"]
-        print(f"resuming {run_name} after epoch {start_epoch} (settings from the checkpoint)")
-
-    writer = SummaryWriter(run_dir, purge_step=start_epoch if ckpt is not None else None) if rank == 0 else SilentWriter()
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
-    progress_path = os.path.join(run_dir, "progress.csv")
-    if rank == 0:
-        write_progress(progress_path, rows)
-    print(f"{SCRIPT} on {args.env_id}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, "
-          f"device {device}, prior {str(prior_dtype).replace('torch.', '')}, output {run_dir}")
-
-    start_time = time.time() - elapsed
-    # Algorithm 1, line 3
-    for epoch in range(start_epoch, args.n_epochs):
-        rollout_s = update_s = 0.0
-        loss_sums, n_updates, train_successes, distinct, prior_rows = {}, 0, [], 0, 0
-        offset_counts = np.zeros(T + 1, np.int64)
-        epoch_start_step = global_step
-        epoch_start = time.time()
-        for cycle in range(args.n_cycles):
-            # Algorithm 1, lines 4-5: sample desired goals, collect trajectories with pi, store them
-            t0 = time.time()
-            episodes, success, _ = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
-            buffer.store(episodes)
-            stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, args.num_envs + 1)) % buffer.capacity]
-            distinct += int((stored == np.arange(T + 1)).sum())  # components of the new episodes
-            train_successes.extend(success)
-            episodes_seen += args.num_envs * world_size  # every worker collected as many
-            global_step += args.num_envs * T * world_size
-            # normalisers from a relabelled sample of the new episodes
-            sample = relabel_future(episodes, args.num_envs * T, args.relabel_ratio, compute_reward, rng)
-            obs_norm.update(sample["obs"])
-            goal_norm.update(sample["goal"])
-            rollout_s += time.time() - t0
-
-            # Algorithm 1, line 6
-            t0 = time.time()
-            for block in range(args.n_update_blocks):
-                for _ in range(args.n_batches):
-                    # Algorithm 1, lines 7-8: sample a minibatch, relabel with future achieved goals;
-                    # Eq. (14)'s subgoals (`--subgoals`): draw the fraction, then merge repeated ones
-                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
-                                                         goal_norm, rng, device)
-                    prior_rows += len(subgoals["row_sample"])
-                    offset_counts += np.bincount(sample["offset"], minlength=T + 1)
-                    # Algorithm 1, lines 9-13
-                    losses = update(batch, subgoals, actor, actor_target, critic, critic_target,
-                                    actor_optimizer, critic_optimizer, args, prior_dtype)
-                    for key, value in losses.items():
-                        loss_sums[key] = loss_sums.get(key, 0.0) + value
-                    n_updates += 1
-                    if args.sync_check_every and (updates_done + n_updates) % args.sync_check_every == 0:
-                        check_in_sync(networks, f"after update {updates_done + n_updates}")
-                # Algorithm 1, line 14: soft update of the target networks
-                soft_update(actor_target, actor, args.polyak)
-                soft_update(critic_target, critic, args.polyak)
-            for key, value in loss_sums.items():
-                if not torch.isfinite(value):
-                    fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
-                         f"checkpoint is {os.path.join(run_dir, 'checkpoint.pt')}.")
-            update_s += time.time() - t0
-            if epoch == start_epoch and cycle == 0:
-                show_progress(time_estimate(rollout_s, update_s, n_updates, args, args.n_epochs - start_epoch), final=True)
-            sps = int((global_step - epoch_start_step) / (time.time() - epoch_start))
-            if not sys.stdout.isatty() and (cycle + 1) % max(1, args.n_cycles // 5) != 0:
-                continue
-            show_progress(f"epoch {epoch + 1}/{args.n_epochs} cycle {cycle + 1}/{args.n_cycles} "
-                          f"episodes {episodes_seen} SPS {sps}")
-        updates_done += n_updates
-
-        # test episodes with the deterministic policy
-        t0 = time.time()
-        frames = [] if args.capture_video else None
-        success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
-        success_rate = mean_over_ranks(success_rate)
-        eval_s = time.time() - t0
-        if frames:
-            imageio.mimsave(os.path.join(run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=40, loop=0)
-
-        means = {key: float(value) / n_updates for key, value in loss_sums.items()}
-        row = {"epoch": epoch + 1, "episodes": episodes_seen, "env_steps": global_step, "updates": updates_done,
-               "success_rate": success_rate, "train_success_rate": mean_over_ranks(float(np.mean(train_successes))), **means,
-               "distinct_subgoals": round(distinct / (args.n_cycles * args.num_envs), 3),
-               "prior_rows": round(prior_rows / n_updates, 1),
-               "wall_s": round(time.time() - start_time, 2), "rollout_s": round(rollout_s, 2),
-               "update_s": round(update_s, 2), "eval_s": round(eval_s, 2)}
-        rows.append(row)
-        step = epoch + 1
-        writer.add_scalar("eval/success_rate", success_rate, step)
-        writer.add_scalar("train/success_rate", row["train_success_rate"], step)
-        for key in ("critic_loss", "q_bc_loss", "kl_loss"):
-            writer.add_scalar(f"losses/{key}", means[key], step)
-        writer.add_scalar("losses/kl_estimate", means["kl"], step)
-        writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
-        writer.add_scalar("losses/mean_q", means["mean_q"], step)
-        writer.add_scalar("policy/log_std", means["log_std"], step)
-        writer.add_scalar("policy/abs_action", means["abs_action"], step)
-        writer.add_scalar("prior/distinct_subgoals_per_episode", row["distinct_subgoals"], step)
-        writer.add_scalar("prior/rows_per_update", row["prior_rows"], step)
-        writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), step)
-        writer.add_scalar("charts/episodes", episodes_seen, step)
-        writer.add_scalar("charts/env_steps", global_step, step)
-        for key in ("rollout_s", "update_s", "eval_s"):
-            writer.add_scalar(f"time/{key}", row[key], step)
-        offsets = np.repeat(np.arange(1, T + 1), offset_counts[1:])  # Fig. 2: relabel offsets used
-        if len(offsets):
-            writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
-        if len(lengths):  # Fig. 6: lengths of successful test episodes
-            writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
-        show_progress(f"epoch {epoch + 1}/{args.n_epochs} | episodes {episodes_seen} | env_steps {global_step} | "
-                      f"success_rate {success_rate:.3f} | wall {row['wall_s']:.0f}s (rollout {rollout_s:.0f}s, "
-                      f"update {update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
-
-        if args.save_model:
-            check_in_sync(networks, f"before saving epoch {epoch + 1}")
-            own = {"buffer": buffer.state_dict(), "python_rng": random.getstate(), "numpy_rng": rng.bit_generator.state,
-                   "torch_rng": torch.get_rng_state(),
-                   "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else [],
-                   "env_rng": env_rng_states(envs), "eval_env_rng": env_rng_states(eval_envs)}  # this worker's own
-            others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
-        if args.save_model and rank == 0:
-            state = {"script": SCRIPT, "args": asdict(args), "run_name": run_name, "epoch": epoch + 1,
-                     "actor": actor.state_dict(), "obs_norm": obs_norm.state_dict(),
-                     "goal_norm": goal_norm.state_dict(), "success_rate": success_rate}
-            if success_rate > best_success:
-                best_success = success_rate
-                save_atomic(state, os.path.join(run_dir, "best_model.pt"))
-            state.update({
-                "critic": critic.state_dict(), "actor_target": actor_target.state_dict(),
-                "critic_target": critic_target.state_dict(), "actor_optimizer": actor_optimizer.state_dict(),
-                "critic_optimizer": critic_optimizer.state_dict(),
-                **own, "world_size": world_size, "ranks": others, "episodes": episodes_seen, "env_steps": global_step,
-                "updates": updates_done, "best_success": best_success, "wall_s": time.time() - start_time,
-                "progress": rows,
-            })
-            save_atomic(state, os.path.join(run_dir, "checkpoint.pt"))
-        if rank == 0:
-            write_progress(progress_path, rows)
-
-    envs.close()
-    eval_envs.close()
-    writer.close()
-    if distributed():
-        dist.destroy_process_group()
+    main(tyro.cli(Args))
