@@ -45,8 +45,9 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from datetime import timedelta
+from types import SimpleNamespace
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -266,18 +267,10 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
     desired_goal = episodes["g"][ep, t]
     goal = np.where(relabel[:, None], episodes["ag"][ep, t + future_offset], desired_goal)
     ag_next = episodes["ag"][ep, t + 1]
-    return {
-        "obs": episodes["obs"][ep, t],
-        "obs_next": episodes["obs"][ep, t + 1],
-        "action": episodes["actions"][ep, t],
-        "goal": goal,
-        "desired_goal": desired_goal,
-        "ag_next": ag_next,
-        "reward": compute_reward(ag_next, goal, {}).astype(np.float32),
-        "ep": ep,
-        "t": t,
-        "offset": np.where(relabel, future_offset, 0),
-    }
+    return {"obs": episodes["obs"][ep, t], "obs_next": episodes["obs"][ep, t + 1], "action": episodes["actions"][ep, t],
+            "goal": goal, "desired_goal": desired_goal, "ag_next": ag_next,
+            "reward": compute_reward(ag_next, goal, {}).astype(np.float32), "ep": ep, "t": t,
+            "offset": np.where(relabel, future_offset, 0)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -545,17 +538,12 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     optimizer_step(actor_optimizer, kl_loss, actor)
     critic.requires_grad_(True)
 
-    return {
-        "critic_loss": critic_loss.detach(),
-        "q_bc_loss": q_bc_loss.detach(),
-        "kl_loss": kl_loss.detach(),
-        "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
-        "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
-        "mean_q": q.mean().detach(),
-        # the policy at the desired goal g, before this step: its spread and how far it moves
-        "log_std": log_std.mean().detach(),
-        "abs_action": torch.tanh(mu).abs().mean().detach(),
-    }
+    return {"critic_loss": critic_loss.detach(), "q_bc_loss": q_bc_loss.detach(), "kl_loss": kl_loss.detach(),
+            "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
+            "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
+            "mean_q": q.mean().detach(),
+            # the policy at the desired goal g, before this step: its spread and how far it moves
+            "log_std": log_std.mean().detach(), "abs_action": torch.tanh(mu).abs().mean().detach()}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,6 +555,14 @@ def policy_action(actor, obs_norm, goal_norm, obs, goal, device, deterministic):
         mu, log_std = actor(torch.as_tensor(x, device=device))
         u = mu if deterministic else mu + log_std.exp() * torch.randn_like(mu)
     return torch.tanh(u).cpu().numpy()
+
+
+def explore_action(a, noise_eps, random_eps, rng):
+    """Gaussian noise (std noise_eps, clipped to [-1, 1]), then with probability random_eps per env
+    a uniform random action instead."""
+    a = np.clip(a + noise_eps * rng.standard_normal(a.shape), -1.0, 1.0)
+    random_action = rng.random(len(a)) < random_eps
+    return np.where(random_action[:, None], rng.uniform(-1.0, 1.0, a.shape), a).astype(np.float32)
 
 
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, frames=None):
@@ -581,9 +577,7 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, fra
         a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device,
                           deterministic=not explore and not args.eval_stochastic)
         if explore:
-            a = np.clip(a + args.noise_eps * rng.standard_normal(a.shape), -1.0, 1.0)
-            random_action = rng.random(n) < args.random_eps
-            a = np.where(random_action[:, None], rng.uniform(-1.0, 1.0, a.shape), a).astype(np.float32)
+            a = explore_action(a, args.noise_eps, args.random_eps, rng)
         executed = a
         if args.env_action_noise > 0:  # D.4: noisy actuators
             executed = np.clip(a + args.env_action_noise * rng.standard_normal(a.shape), -1.0, 1.0)
@@ -593,12 +587,8 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, fra
         success = np.asarray(info["is_success"], dtype=bool)
         first_success[(first_success < 0) & success] = t + 1
         obs.append(ob["observation"]), ag.append(ob["achieved_goal"]), actions.append(a)
-    episodes = {
-        "obs": np.stack(obs, 1),
-        "ag": np.stack(ag, 1),
-        "g": np.stack(g, 1),
-        "actions": np.stack(actions, 1).astype(np.float32),
-    }
+    episodes = {"obs": np.stack(obs, 1), "ag": np.stack(ag, 1), "g": np.stack(g, 1),
+                "actions": np.stack(actions, 1).astype(np.float32)}
     return episodes, success.astype(np.float64), first_success
 
 
@@ -652,10 +642,11 @@ def main(args):
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
     buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
 
-    run = Run(args, run_name, run_dir, rank, world_size, rng, device, envs, eval_envs, own={"buffer": buffer},
-              saved={"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
-                     "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
-                     "obs_norm": obs_norm, "goal_norm": goal_norm})
+    saved = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer, "obs_norm": obs_norm,
+             "goal_norm": goal_norm}  # in a checkpoint, rank 0's for all workers; `own`: each worker's
+    run = SimpleNamespace(args=args, run_name=run_name, run_dir=run_dir, rank=rank, world_size=world_size, rng=rng,
+                          device=device, envs=envs, eval_envs=eval_envs, saved=saved, own={"buffer": buffer})
     state = restore(run, ckpt)
     writer = open_logs(run, state)
     print(f"{SCRIPT} on {args.env_id}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, "
@@ -701,16 +692,19 @@ def main(args):
         state.epoch = epoch + 1
         log_epoch(run, writer, state, log, success_rate, lengths, eval_s)
         save_checkpoint(run, state, success_rate)
-        if rank == 0:
-            write_progress(os.path.join(run_dir, "progress.csv"), state.rows)
     finish(run, writer)
 
 
 # =============================================================================================
 # Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
 # =============================================================================================
+PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
+                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "kl_fraction", "mean_q", "log_std",
+                    "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
+
+
 class EpochLog:
-    """What one epoch's log rows average: losses, subgoal and relabel statistics, time per phase."""
+    """What an epoch's row averages: losses, subgoal and relabel statistics, time per phase."""
 
     def __init__(self, T, state):
         self.T, self.losses, self.n_updates, self.train_successes = T, {}, 0, []
@@ -719,8 +713,7 @@ class EpochLog:
         self.start_step, self.start_time = state.env_steps, time.time()
 
     def add_episodes(self, buffer, success):
-        n = len(success)
-        stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, n + 1)) % buffer.capacity]
+        stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, len(success) + 1)) % buffer.capacity]
         self.distinct += int((stored == np.arange(self.T + 1)).sum())  # components of the new episodes
         self.train_successes.extend(success)
 
@@ -733,7 +726,7 @@ class EpochLog:
 
 
 def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
-    """One row of progress.csv, the TensorBoard scalars and histograms, one line on the console."""
+    """The epoch's row of progress.csv, its TensorBoard scalars and histograms, a line on the console."""
     args, step, T = run.args, state.epoch, log.T
     means = {key: float(value) / log.n_updates for key, value in log.losses.items()}
     row = {"epoch": step, "episodes": state.episodes, "env_steps": state.env_steps, "updates": state.updates,
@@ -742,22 +735,18 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
            "prior_rows": round(log.prior_rows / log.n_updates, 1), "wall_s": round(time.time() - run.start_time, 2),
            "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
     state.rows.append(row)
-    writer.add_scalar("eval/success_rate", success_rate, step)
-    writer.add_scalar("train/success_rate", row["train_success_rate"], step)
-    for key in ("critic_loss", "q_bc_loss", "kl_loss"):
-        writer.add_scalar(f"losses/{key}", means[key], step)
-    writer.add_scalar("losses/kl_estimate", means["kl"], step)
-    writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
-    writer.add_scalar("losses/mean_q", means["mean_q"], step)
-    writer.add_scalar("policy/log_std", means["log_std"], step)
-    writer.add_scalar("policy/abs_action", means["abs_action"], step)
-    writer.add_scalar("prior/distinct_subgoals_per_episode", row["distinct_subgoals"], step)
-    writer.add_scalar("prior/rows_per_update", row["prior_rows"], step)
-    writer.add_scalar("charts/SPS", int(state.env_steps / (time.time() - run.start_time)), step)
-    writer.add_scalar("charts/episodes", state.episodes, step)
-    writer.add_scalar("charts/env_steps", state.env_steps, step)
-    for key in ("rollout_s", "update_s", "eval_s"):
-        writer.add_scalar(f"time/{key}", row[key], step)
+    scalars = {"eval/success_rate": success_rate, "train/success_rate": row["train_success_rate"],
+               **{f"losses/{key}": means[key] for key in ("critic_loss", "q_bc_loss", "kl_loss")},
+               "losses/kl_estimate": means["kl"], "prior/kl_fraction": means["kl_fraction"],
+               "losses/mean_q": means["mean_q"], "policy/log_std": means["log_std"],
+               "policy/abs_action": means["abs_action"],
+               "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
+               "prior/rows_per_update": row["prior_rows"],
+               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
+               "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
+               "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}
+    for tag, value in scalars.items():
+        writer.add_scalar(tag, value, step)
     offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
     if len(offsets):
         writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
@@ -769,29 +758,24 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
 
 
 def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
-    """Test episodes after an epoch (GIF of the first with `--capture-video`): success over all workers."""
-    t0 = time.time()
-    frames = [] if run.args.capture_video else None
+    """Test episodes after an epoch (a GIF of the first with `--capture-video`); success over all workers."""
+    t0, frames = time.time(), [] if run.args.capture_video else None
     success_rate, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng,
                                             run.device, frames)
-    success_rate = mean_over_ranks(success_rate)
     if frames:
         imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=40, loop=0)
-    return success_rate, lengths, time.time() - t0
+    return mean_over_ranks(success_rate), lengths, time.time() - t0
 
 
 def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device):
     """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
-    actor.load_state_dict(ckpt["actor"])
-    obs_norm.load_state_dict(ckpt["obs_norm"])
-    goal_norm.load_state_dict(ckpt["goal_norm"])
-    writer = SummaryWriter(run_dir)
-    frames = [] if args.capture_video else None
+    for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
+        module.load_state_dict(ckpt[name])
+    writer, frames, step = SummaryWriter(run_dir), [] if args.capture_video else None, ckpt.get("epoch", 0)
     success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
-    writer.add_scalar("eval/success_rate", success_rate, ckpt.get("epoch", 0))
+    writer.add_scalar("eval/success_rate", success_rate, step)
     if len(lengths):
-        writer.add_histogram("eval/successful_episode_length", lengths, ckpt.get("epoch", 0),
-                             bins=np.arange(0.5, T + 1.5))
+        writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
     with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
         f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
                 f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
@@ -804,75 +788,40 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
 
 
 def prepare(args):
-    """Check the command line, then settle the run's settings: `--resume` takes the checkpoint's
-    (except --n-epochs, --cuda, --capture-video and the torchrun flags), `--evaluate` the saved
-    env and width. Joins torchrun's group; names the run and makes its folder. Ctrl-C ends it."""
+    """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the
+    saved env and width), join torchrun's group, name the run and make its folder."""
     validate_args(args)
-    ckpt = None
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
     rank, world_size = init_distributed(args)  # (0, 1) in a plain run
+    ckpt = None
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume, "--resume")
-        keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
-                "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
-                "dist_timeout_s": args.dist_timeout_s}
-        args = Args(**{**ckpt["args"], **keep})
-        validate_args(args)
-        check_resume(args, ckpt, world_size)
+        args = resumed_args(args, ckpt, world_size)
     elif args.evaluate is not None:
         ckpt = load_checkpoint(args.evaluate, "--evaluate")
-        args.env_id = ckpt["args"]["env_id"]
-        args.hidden_dim = ckpt["args"]["hidden_dim"]
+        args.env_id, args.hidden_dim = ckpt["args"]["env_id"], ckpt["args"]["hidden_dim"]
     args.env_id = resolve_env_id(args.env_id)
     check_env_id(args.env_id)
-
-    if args.resume is not None:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
-    else:
-        tag = "eval" if args.evaluate is not None else args.exp_name
-        run_name = broadcast_object(f"{args.env_id}__{tag}__{args.seed}__{int(time.time())}")
-        run_dir = os.path.join("runs", run_name)
-    if rank == 0:  # only rank 0 writes
-        os.makedirs(run_dir, exist_ok=True)
-    args.capture_video = args.capture_video and rank == 0
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
-    stop_on_ctrl_c(args, run_dir, rank)
-    return args, ckpt, rank, world_size, run_name, run_dir
+    return (args, ckpt, rank, world_size, *make_run_dir(args, ckpt, rank, args.env_id))
 
 
 def validate_args(args):
     """Reject bad settings before any work: every message says what is wrong and what is right."""
-    for name in ("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size",
-                 "buffer_size", "hidden_dim", "n_test_rollouts", "prior_chunk_rows"):
-        value = getattr(args, name)
-        if value <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {value}.")
-    for name in ("relabel_ratio", "random_eps", "polyak"):
-        value = getattr(args, name)
-        if not 0.0 <= value <= 1.0:
-            fail(f"--{name.replace('_', '-')} is a probability/fraction and must be in [0, 1], got {value}.")
-    if not 0.0 < args.subgoal_fraction <= 1.0:
-        fail(f"--subgoal-fraction must be in (0, 1] (at least one subgoal), got {args.subgoal_fraction}.")
-    if not 0.0 <= args.gamma < 1.0:
-        fail(f"--gamma must be in [0, 1), got {args.gamma}.")
-    for name in ("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"):
-        value = getattr(args, name)
-        if not value >= 0.0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {value}.")
-    for name in ("actor_lr", "critic_lr", "dist_timeout_s"):
-        value = getattr(args, name)
-        if not value > 0.0:
-            fail(f"--{name.replace('_', '-')} must be > 0, got {value}.")
-    if args.sync_check_every < 0:
-        fail(f"--sync-check-every must be >= 0 (0: only before each checkpoint), got {args.sync_check_every}.")
-
-
-PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
-                    "critic_loss", "q_bc_loss", "kl_loss", "kl", "kl_fraction", "mean_q", "log_std",
-                    "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s", "update_s", "eval_s"]
+    checks = [(("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size", "buffer_size",
+                "hidden_dim", "n_test_rollouts", "prior_chunk_rows"), lambda v: v > 0, "must be a positive integer"),
+              (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
+               "is a probability/fraction and must be in [0, 1]"),
+              (("subgoal_fraction",), lambda v: 0.0 < v <= 1.0, "must be in (0, 1] (at least one subgoal)"),
+              (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
+              (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,
+               "must be >= 0"),
+              (("actor_lr", "critic_lr", "dist_timeout_s"), lambda v: v > 0.0, "must be > 0"),
+              (("sync_check_every",), lambda v: v >= 0, "must be >= 0 (0: only before each checkpoint)")]
+    for names, ok, rule in checks:
+        for name in names:
+            if not ok(getattr(args, name)):
+                fail(f"--{name.replace('_', '-')} {rule}, got {getattr(args, name)}.")
 
 
 # Shared by gcqs.py, ddpg_her.py and wgcsl.py (tests/test_shared_pieces.py keeps them identical)
@@ -882,70 +831,85 @@ FETCH_ALIAS = re.compile(r"^(Fetch(?:Reach|Push|Slide|PickAndPlace)(?:Dense)?)-v
 def resolve_env_id(env_id):
     """Map the paper-era `-v2`/`-v3` Fetch ids to `-v4` (the only working version), with a notice."""
     match = FETCH_ALIAS.match(env_id)
-    if match:
-        new_id = f"{match.group(1)}-v4"
-        print(f"notice: {env_id} is not registered in gymnasium-robotics 1.4; using {new_id}")
-        return new_id
-    return env_id
+    if not match:
+        return env_id
+    print(f"notice: {env_id} is not registered in gymnasium-robotics 1.4; using {match.group(1)}-v4")
+    return f"{match.group(1)}-v4"
 
 
 def check_env_id(env_id):
     """Exit with a clear message if `env_id` is unknown or not a goal-conditioned env."""
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=5, cutoff=0.6)
-        hint = f" Closest registered ids: {', '.join(close)}." if close else ""
-        fail(f"--env-id {env_id!r} is not a registered environment.{hint}")
+        fail(f"--env-id {env_id!r} is not a registered environment."
+             + (f" Closest registered ids: {', '.join(close)}." if close else ""))
     try:
         env = gym.make(env_id)
     except Exception as e:  # e.g. the mujoco-py based -v1 Fetch envs
         fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
-    space, base = env.observation_space, env.unwrapped
+    space, keys = env.observation_space, {"observation", "achieved_goal", "desired_goal"}
     env.close()
-    keys = {"observation", "achieved_goal", "desired_goal"}
-    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(
-        base, "compute_reward"
-    ):
-        fail(
-            f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
-            f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3)."
-        )
+    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(env.unwrapped,
+                                                                                            "compute_reward"):
+        fail(f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
+             f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3).")
 
 
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py and antmaze_gcqs.py (tests/test_shared_pieces.py keeps them identical)
-@dataclass
-class Run:
-    """What the steps of a run below share: settings, where it writes, this worker, its RNG and envs,
-    `saved` (networks, optimisers, normalisers; rank 0's copy is every worker's) and `own` (each
-    worker's own buffers) for checkpoints."""
-    args: object
-    run_name: str
-    run_dir: str
-    rank: int
-    world_size: int
-    rng: np.random.Generator
-    device: torch.device
-    envs: object
-    eval_envs: object
-    own: dict
-    saved: dict
-    start_time: float = 0.0  # the clock at epoch 0 (earlier than this process for a resumed run)
-    first_epoch: int = 0  # the first epoch this process runs
-
-    def networks(self):
-        return [module for module in self.saved.values() if isinstance(module, nn.Module)]
+def fail(message):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
-@dataclass
-class RunState:
-    """The counters a checkpoint carries: epochs done, episodes, env steps, updates, the best test
-    success so far (for best_model.pt), wall time, and the progress rows."""
-    epoch: int = 0
-    episodes: int = 0
-    env_steps: int = 0
-    updates: int = 0
-    best_success: float = -1.0
-    wall_s: float = 0.0
-    rows: list = field(default_factory=list)
+def check_buffer_size(args, T):
+    if args.evaluate is None and args.buffer_size < T * args.num_envs:
+        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
+
+
+def resumed_args(args, ckpt, world_size):
+    """`--resume`: the checkpoint's settings but this command's --n-epochs, --cuda, --capture-video, torchrun flags."""
+    keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video, "resume": args.resume,
+            "evaluate": None, "dist_backend": args.dist_backend, "dist_timeout_s": args.dist_timeout_s}
+    args = type(args)(**{**ckpt["args"], **keep})
+    validate_args(args)
+    if (saved := ckpt.get("world_size", 1)) != world_size:
+        how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
+        fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
+             f"state; this run has {world_size}. Resume it with {how}.")
+    if args.n_epochs <= ckpt["epoch"]:
+        fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
+    return args
+
+
+def make_run_dir(args, ckpt, rank, env_name):
+    """runs/{env}__{exp_name}__{seed}__{time}, or a resumed run's own folder (only rank 0 writes);
+    from here on Ctrl-C ends the run with one line."""
+    if args.resume is not None:
+        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
+    else:
+        tag = "eval" if args.evaluate is not None else args.exp_name
+        run_name = broadcast_object(f"{env_name}__{tag}__{args.seed}__{int(time.time())}")
+        run_dir = os.path.join("runs", run_name)
+    if rank == 0:
+        os.makedirs(run_dir, exist_ok=True)
+    args.capture_video = args.capture_video and rank == 0
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
+        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+    stop_on_ctrl_c(args, run_dir, rank)
+    return run_name, run_dir
+
+
+def stop_on_ctrl_c(args, run_dir, rank):
+    def stop(signum, frame):  # one line, not a traceback from inside MuJoCo
+        path = os.path.join(run_dir, "checkpoint.pt")
+        how = (f"the last checkpoint is {path}; continue with: python {SCRIPT}.py --resume {path} --n-epochs "
+               f"{args.n_epochs}") if os.path.exists(path) else "no checkpoint yet (one is written after each epoch)"
+        if rank == 0:
+            print(f"\nstopped by Ctrl-C: {how}", file=sys.stderr, flush=True)
+        raise SystemExit(130)
+
+    signal.signal(signal.SIGINT, stop)
 
 
 def optimizer_step(optimizer, loss, module):
@@ -957,11 +921,10 @@ def optimizer_step(optimizer, loss, module):
 
 
 def restore(run, ckpt):
-    """A fresh RunState, or (`--resume`) the checkpoint's networks, this worker's own buffers and RNG
-    states, and its counters."""
-    if ckpt is None:
-        state = RunState()
-    else:
+    """The run's counters: zero, or after `--resume` the checkpoint's, with its networks, this worker's
+    own buffers and its RNG states."""
+    state = SimpleNamespace(epoch=0, episodes=0, env_steps=0, updates=0, best_success=-1.0, wall_s=0.0, rows=[])
+    if ckpt is not None:
         for name, module in run.saved.items():
             module.load_state_dict(ckpt[name])
         own = ckpt if run.rank == 0 else ckpt["ranks"][run.rank - 1]  # this worker's buffer and RNG states
@@ -974,16 +937,16 @@ def restore(run, ckpt):
             torch.cuda.set_rng_state_all(own["cuda_rng"])
         set_env_rng_states(run.envs, own["env_rng"])
         set_env_rng_states(run.eval_envs, own["eval_env_rng"])
-        state = RunState(ckpt["epoch"], ckpt["episodes"], ckpt["env_steps"], ckpt["updates"], ckpt["best_success"],
-                         ckpt["wall_s"], ckpt["progress"])
+        state = SimpleNamespace(**{key: ckpt[key] for key in ("epoch", "episodes", "env_steps", "updates",
+                                                              "best_success", "wall_s")}, rows=ckpt["progress"])
         print(f"resuming {run.run_name} after epoch {state.epoch} (settings from the checkpoint)")
     run.start_time, run.first_epoch = time.time() - state.wall_s, state.epoch
     return state
 
 
 def open_logs(run, state):
-    """The TensorBoard writer (rank 0 only; a resumed run's events past its checkpoint are purged)
-    with the settings as a text table, and progress.csv as far as the checkpoint."""
+    """Rank 0's TensorBoard writer (events past a resumed checkpoint purged), the settings as a text
+    table, and progress.csv as far as the checkpoint."""
     if run.rank != 0:
         return SilentWriter()
     writer = SummaryWriter(run.run_dir, purge_step=state.epoch if run.args.resume is not None else None)
@@ -994,30 +957,29 @@ def open_logs(run, state):
 
 
 def save_checkpoint(run, state, success_rate):
-    """After an epoch (`--save-model`): best_model.pt (actor, normalisers) at a new best test success,
-    and checkpoint.pt with all a resume needs, every worker's own part included. Rank 0 writes both,
-    each to a temporary file renamed over the old one."""
-    if not run.args.save_model:
-        return
-    check_in_sync(run.networks(), f"before saving epoch {state.epoch}")
-    own = {**{name: part.state_dict() for name, part in run.own.items()}, "python_rng": random.getstate(),
-           "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-           "cuda_rng": torch.cuda.get_rng_state_all() if run.device.type == "cuda" else [],
-           "env_rng": env_rng_states(run.envs), "eval_env_rng": env_rng_states(run.eval_envs)}
-    others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
-    if run.rank != 0:
-        return
-    model = {"script": SCRIPT, "args": asdict(run.args), "run_name": run.run_name, "epoch": state.epoch,
-             **{name: run.saved[name].state_dict() for name in ("actor", "obs_norm", "goal_norm")},
-             "success_rate": success_rate}
-    if success_rate > state.best_success:
-        state.best_success = success_rate
-        save_atomic(model, os.path.join(run.run_dir, "best_model.pt"))
-    save_atomic({**model, **{name: module.state_dict() for name, module in run.saved.items()}, **own,
-                 "world_size": run.world_size, "ranks": others, "episodes": state.episodes,
-                 "env_steps": state.env_steps, "updates": state.updates, "best_success": state.best_success,
-                 "wall_s": time.time() - run.start_time, "progress": state.rows},
-                os.path.join(run.run_dir, "checkpoint.pt"))
+    """After an epoch: best_model.pt (actor, normalisers) at a new best test success, checkpoint.pt with all
+    a resume needs (every worker's own part too), then progress.csv; rank 0 writes, each file atomically."""
+    if run.args.save_model:
+        check_in_sync([m for m in run.saved.values() if isinstance(m, nn.Module)], f"before saving epoch {state.epoch}")
+        own = {**{name: part.state_dict() for name, part in run.own.items()}, "python_rng": random.getstate(),
+               "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+               "cuda_rng": torch.cuda.get_rng_state_all() if run.device.type == "cuda" else [],
+               "env_rng": env_rng_states(run.envs), "eval_env_rng": env_rng_states(run.eval_envs)}
+        others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
+    if run.args.save_model and run.rank == 0:
+        model = {"script": SCRIPT, "args": asdict(run.args), "run_name": run.run_name, "epoch": state.epoch,
+                 **{name: run.saved[name].state_dict() for name in ("actor", "obs_norm", "goal_norm")},
+                 "success_rate": success_rate}
+        if success_rate > state.best_success:
+            state.best_success = success_rate
+            save_atomic(model, os.path.join(run.run_dir, "best_model.pt"))
+        save_atomic({**model, **{name: module.state_dict() for name, module in run.saved.items()}, **own,
+                     "world_size": run.world_size, "ranks": others, "episodes": state.episodes,
+                     "env_steps": state.env_steps, "updates": state.updates, "best_success": state.best_success,
+                     "wall_s": time.time() - run.start_time, "progress": state.rows},
+                    os.path.join(run.run_dir, "checkpoint.pt"))
+    if run.rank == 0:
+        write_progress(os.path.join(run.run_dir, "progress.csv"), state.rows)
 
 
 def report_cycle(run, state, log, epoch, cycle):
@@ -1028,17 +990,16 @@ def report_cycle(run, state, log, epoch, cycle):
             fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
                  f"checkpoint is {os.path.join(run.run_dir, 'checkpoint.pt')}.")
     if cycle == 0 and epoch == run.first_epoch:
-        show_progress(time_estimate(log.rollout_s, log.update_s, log.n_updates, args, args.n_epochs - epoch), final=True)
+        show_progress(time_estimate(log.rollout_s, log.update_s, log.n_updates, args, args.n_epochs - epoch), True)
     if sys.stdout.isatty() or (cycle + 1) % max(1, args.n_cycles // 5) == 0:
         sps = int((state.env_steps - log.start_step) / (time.time() - log.start_time))
         show_progress(f"epoch {epoch + 1}/{args.n_epochs} cycle {cycle + 1}/{args.n_cycles} "
                       f"episodes {state.episodes} SPS {sps}")
 
 
-def sync_check(run, n_updates):
-    """Under torchrun, every `--sync-check-every` updates: all workers must hold identical parameters."""
+def sync_check(run, n_updates):  # under torchrun, every --sync-check-every updates
     if run.args.sync_check_every and n_updates % run.args.sync_check_every == 0:
-        check_in_sync(run.networks(), f"after update {n_updates}")
+        check_in_sync([m for m in run.saved.values() if isinstance(m, nn.Module)], f"after update {n_updates}")
 
 
 def finish(run, writer):
@@ -1047,42 +1008,6 @@ def finish(run, writer):
     writer.close()
     if distributed():
         dist.destroy_process_group()
-
-
-def stop_on_ctrl_c(args, run_dir, rank):
-    """Ctrl-C ends the run with one line: where its last checkpoint is and how to continue it."""
-    def stop(signum, frame):
-        if rank == 0:
-            path = os.path.join(run_dir, "checkpoint.pt")
-            if os.path.exists(path):
-                how = f"the last checkpoint is {path}; continue with: python {SCRIPT}.py --resume {path}"
-                how += f" --n-epochs {args.n_epochs}"
-            else:
-                how = "no checkpoint was written yet (one is written after each epoch with --save-model)"
-            print(f"\nstopped by Ctrl-C: {how}", file=sys.stderr, flush=True)
-        raise SystemExit(130)
-
-    signal.signal(signal.SIGINT, stop)
-
-
-def check_resume(args, ckpt, world_size):
-    if ckpt.get("world_size", 1) != world_size:
-        saved = ckpt.get("world_size", 1)
-        how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
-        fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
-             f"state; this run has {world_size}. Resume it with {how}.")
-    if args.n_epochs <= ckpt["epoch"]:
-        fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
-
-
-def check_buffer_size(args, T):
-    if args.evaluate is None and args.buffer_size < T * args.num_envs:
-        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
-
-
-def fail(message):
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
 
 
 def env_rng_states(envs):
@@ -1112,29 +1037,25 @@ def load_checkpoint(path, flag):
 
 def save_atomic(obj, path):
     """Write to a temporary file in the same folder, then rename: a kill never leaves half a file."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
+    with open(f"{path}.tmp", "wb") as f:
         torch.save(obj, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
+    os.replace(f"{path}.tmp", path)
 
 
 def write_progress(path, rows):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
+    with open(f"{path}.tmp", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=PROGRESS_COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
+    os.replace(f"{path}.tmp", path)
 
 
 def time_estimate(rollout_s, update_s, n_updates, args, epochs_left):
-    """What one epoch and the rest of the run take at the speed of the first cycle; test episodes
-    are costed as rollouts of the same length."""
-    def words(seconds):
-        return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min" if seconds < 7200 else \
-            f"{seconds / 3600:.1f} h"
+    """One epoch and the rest of the run at the first cycle's speed (test episodes costed as rollouts)."""
+    def words(s):
+        return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
     epoch_s = args.n_cycles * (rollout_s + update_s) + rollout_s / args.num_envs * args.n_test_rollouts
     return (f"first cycle: {args.num_envs} episodes in {rollout_s:.1f} s, {n_updates} updates in {update_s:.1f} s; "
@@ -1142,8 +1063,7 @@ def time_estimate(rollout_s, update_s, n_updates, args, epochs_left):
             f"{words(epoch_s * epochs_left)}")
 
 
-def show_progress(text, final=False):
-    """In place on a terminal, plain lines otherwise."""
+def show_progress(text, final=False):  # in place on a terminal, plain lines otherwise
     if sys.stdout.isatty():
         print(f"\r\033[K{text}", end="\n" if final else "", flush=True)
     else:
@@ -1164,7 +1084,9 @@ def init_distributed(args):
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
     gpus = torch.cuda.device_count()
-    backend = ("nccl" if args.cuda and gpus > local_rank else "gloo") if args.dist_backend == "auto" else args.dist_backend
+    backend = args.dist_backend
+    if backend == "auto":
+        backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
     if backend == "nccl":
         if gpus <= local_rank:
             fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
