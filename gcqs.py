@@ -3,7 +3,8 @@
 
 Reading order: Args, env, normaliser, replay buffer and `future` relabeller, subgoals (Eq. 14),
 actor and twin-Q critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14).
-Below the banner "Running it" sit checkpoints, many workers and input checks.
+Below the banner "Running it" sit checkpoints, many workers and input checks. A comment
+"# Shared by a.py, b.py" heads pieces that those scripts carry identically (tests/test_shared_pieces.py).
 
 Where this script differs from the paper's text or its public code (README, "gcqs.py against
 Algorithm 1"):
@@ -153,7 +154,7 @@ class Args:
 
 # ---------------------------------------------------------------------------------------------
 # Environments
-# Shared by gcqs.py, ddpg_her.py and wgcsl.py (tests/test_shared_pieces.py keeps them identical)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py
 def make_env(env_id, render=False):
     def thunk():
         return gym.make(env_id, render_mode="rgb_array" if render else None)
@@ -176,6 +177,7 @@ def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
 
 # ---------------------------------------------------------------------------------------------
 # Normaliser (running mean / std, as Plappert et al. 2018)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 class Normalizer:
     def __init__(self, size, eps=1e-2, clip_range=5.0, clip_obs=200.0):
         self.size, self.eps, self.clip_range, self.clip_obs = size, eps, clip_range, clip_obs
@@ -212,6 +214,7 @@ class Normalizer:
 
 # ---------------------------------------------------------------------------------------------
 # Replay buffer of whole episodes, `future` relabelling
+# Shared by gcqs.py, antmaze_gcqs.py
 class ReplayBuffer:
     """Episodes of T steps: obs[T+1], ag[T+1], g[T], actions[T], in a ring of whole episodes;
     sg_rep[T+1] names each achieved goal's mixture component in the prior (`merge_subgoals`)."""
@@ -255,6 +258,7 @@ class ReplayBuffer:
             value[: self.size] = state["data"][key].numpy()
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
     """Sample transitions (episode, t ~ U{0..T-1}); with probability `relabel_ratio` replace the
     goal by ag[t + offset], offset ~ U{1..T-t} (Algorithm 1, line 8). Rewards from the env's
@@ -275,6 +279,7 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
 
 # ---------------------------------------------------------------------------------------------
 # Subgoals of the prior, Eq. (14)
+# Shared by gcqs.py, antmaze_gcqs.py
 def merge_subgoals(ag, tol):
     """Mixture components of Eq. (14) with equal subgoals are the same Gaussian, so achieved goals
     of one episode that agree within `tol` (max-abs, raw scale) become one component. Each ag[t]
@@ -308,6 +313,21 @@ def allowed_subgoals(data, sample, mode, compute_reward):
     return allowed
 
 
+def distinct_subgoals(names):
+    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
+    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
+    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
+    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
+    (R,) log(c_j / K_i). A sample without subgoals has no row."""
+    B, K = names.shape
+    drawn = names >= 0
+    n = int(names.max()) + 1 if drawn.any() else 1
+    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
+    row_sample, row_t = np.divmod(key, n)
+    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
+
+
+# This file's own
 def sample_subgoals(allowed, fraction, rng):
     """Which allowed achieved goals are subgoals in Eq. (14): all of them, or a random `fraction`
     of each sample's allowed ones (at least one where any is allowed, D.1), drawn before any
@@ -323,20 +343,6 @@ def sample_subgoals(allowed, fraction, rng):
     rank = np.empty_like(order)
     np.put_along_axis(rank, order, np.arange(n)[None], axis=1)
     return np.where(rank < K[:, None], times, -1)
-
-
-def distinct_subgoals(names):
-    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
-    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
-    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
-    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
-    (R,) log(c_j / K_i). A sample without subgoals has no row."""
-    B, K = names.shape
-    drawn = names >= 0
-    n = int(names.max()) + 1 if drawn.any() else 1
-    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
-    row_sample, row_t = np.divmod(key, n)
-    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
 
 
 def step2_goal_input(goals, goal_norm, raw):
@@ -374,6 +380,7 @@ def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
 
 # ---------------------------------------------------------------------------------------------
 # Networks and the prior
+# Shared by gcqs.py, antmaze_gcqs.py
 LOG_STD_MIN, LOG_STD_MAX = -20, 2
 
 
@@ -485,6 +492,7 @@ def resolve_prior_dtype(name, device):
     return torch.bfloat16 if native else torch.float32
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def soft_update(target, online, polyak):
     with torch.no_grad():
         for p_target, p in zip(target.parameters(), online.parameters()):
@@ -493,6 +501,7 @@ def soft_update(target, online, polyak):
 
 # ---------------------------------------------------------------------------------------------
 # One update, Algorithm 1 lines 9-13
+# Shared by gcqs.py, antmaze_gcqs.py
 def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_optimizer, critic_optimizer, args,
            prior_dtype=torch.float32):
     """batch: normalised tensors obs, obs_next, goal (relabelled g'), desired_goal (g), action, reward;
@@ -548,6 +557,7 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
 
 # ---------------------------------------------------------------------------------------------
 # Rollouts
+# Shared by gcqs.py, antmaze_gcqs.py
 def policy_action(actor, obs_norm, goal_norm, obs, goal, device, deterministic):
     """One forward pass over all envs: tanh(mu) or tanh(u), u ~ N(mu, sigma), in [-1, 1]."""
     x = np.concatenate([obs_norm.normalize(obs), goal_norm.normalize(goal)], -1)
@@ -557,6 +567,7 @@ def policy_action(actor, obs_norm, goal_norm, obs, goal, device, deterministic):
     return torch.tanh(u).cpu().numpy()
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def explore_action(a, noise_eps, random_eps, rng):
     """Gaussian noise (std noise_eps, clipped to [-1, 1]), then with probability random_eps per env
     a uniform random action instead."""
@@ -565,6 +576,7 @@ def explore_action(a, noise_eps, random_eps, rng):
     return np.where(random_action[:, None], rng.uniform(-1.0, 1.0, a.shape), a).astype(np.float32)
 
 
+# This file's own
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, frames=None):
     """Run one T-step episode in each env (Algorithm 1, lines 4-5: reset samples g ~ p(g)).
     Returns the episodes, success at the last step, and the first step of success (-1: none)."""
@@ -824,7 +836,7 @@ def validate_args(args):
                 fail(f"--{name.replace('_', '-')} {rule}, got {getattr(args, name)}.")
 
 
-# Shared by gcqs.py, ddpg_her.py and wgcsl.py (tests/test_shared_pieces.py keeps them identical)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py
 FETCH_ALIAS = re.compile(r"^(Fetch(?:Reach|Push|Slide|PickAndPlace)(?:Dense)?)-v[23]$")
 
 
@@ -855,7 +867,7 @@ def check_env_id(env_id):
              f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3).")
 
 
-# Shared by gcqs.py, ddpg_her.py, wgcsl.py and antmaze_gcqs.py (tests/test_shared_pieces.py keeps them identical)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def fail(message):
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
@@ -1070,7 +1082,7 @@ def show_progress(text, final=False):  # in place on a terminal, plain lines oth
         print(text, flush=True)
 
 
-# Shared by gcqs.py, ddpg_her.py, wgcsl.py and antmaze_gcqs.py (tests/test_shared_pieces.py keeps them identical)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 # Many workers under torchrun (docs/torchrun.md): one env set, buffer and exploration per worker;
 # rank 0's parameters broadcast once, gradients and normaliser sums summed. A plain run starts no group.
 def init_distributed(args):
