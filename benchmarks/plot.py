@@ -11,7 +11,14 @@ the algorithm scripts write), and writes to `--out`:
 - `successful_lengths.png`: the lengths of successful test episodes at the last epoch (Fig. 6);
 - `ablations.png` and `ablations.md`: runs of `--ablations` (gcqs with other flags) per epoch
   beside gcqs and ddpg_her of the same protocol and seed: success, policy log-std and |action|,
-  KL, Q; the table gives each run's episodes to 0.3 / 0.45 / 0.6 and its last success and log-std.
+  KL, Q; the table gives each run's episodes to 0.3 / 0.45 / 0.6 and its last success and log-std;
+- `subgoals.png` and `subgoals.md` (`--subgoal-readings`, with `--results` only): the GCQS readings
+  on the one-block protocol (all: `{results}/blocks1/gcqs_seed*`; future, ahead, beta0, rawstep2:
+  `{ablations}/blocks1/gcqs-{sgfuture,sgahead,beta0[-bcmean],rawstep2}_seed*`) beside ddpg_her:
+  each seed's success against episodes and the seed mean, one panel per reading, and the episodes
+  to 0.3 / 0.45 / 0.6 / 0.9; the table adds the final success and the decision score (mean success
+  over epochs 16-20, complete seeds), applies the decision rule for the default reading (KL on:
+  all, future, ahead; seeds 1-3), and pools `--default-reading` against ddpg_her over seeds 1-5.
 The histograms come from each run's TensorBoard events. Missing or partial runs are named (on
 stdout and in the table) and the rest is still drawn: a script's curves and table row use its
 complete runs, or, where it has none, its partial ones up to their common length.
@@ -24,6 +31,7 @@ import importlib.util
 import json
 import os
 import re
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -62,6 +70,11 @@ class Args:
     ablations: Optional[str] = "benchmarks/results/fetchpush_ablations"
     """folder of ablation runs ({protocol}/gcqs-{tag}_seed{seed}/, `fetchpush_runs.py --tag`): drawn
     per epoch beside gcqs and ddpg_her of the same protocol and seed in `ablations.png` (None: skip)"""
+    subgoal_readings: bool = True
+    """write subgoals.png and subgoals.md: the GCQS readings (all, future, ahead, beta0, rawstep2) on
+    blocks1 beside ddpg_her, and the decision rule for the default reading (with `--results` only)"""
+    default_reading: str = "all"
+    """the reading pooled over seeds 1-5 against ddpg_her in subgoals.md ("default vs DDPG+HER")"""
 
 
 def read_rows(path):
@@ -347,6 +360,350 @@ def plot_ablations(runs, ablations, out):
     return lines, notes
 
 
+# GCQS readings on the one-block protocol: name -> (folder: results or ablations, run names, what it is)
+READINGS = {
+    "all": ("results", ("gcqs",), "subgoals ag[0..T] (the default so far)"),
+    "future": ("ablations", ("gcqs-sgfuture",), "--subgoals future"),
+    "ahead": ("ablations", ("gcqs-sgahead",), "--subgoals ahead"),
+    "beta0": ("ablations", ("gcqs-beta0", "gcqs-beta0-bcmean"), "--beta 0 (KL off), BC on the mean action"),
+    "rawstep2": ("ablations", ("gcqs-rawstep2",), "--step2-raw-goals"),
+    "ddpg_her": ("results", ("ddpg_her",), "baseline"),
+}
+READING_FLAGS = {"future": "--subgoals future", "ahead": "--subgoals ahead", "beta0": "--beta 0",
+                 "rawstep2": "--step2-raw-goals"}  # what each reading's manifests should say
+READING_COLORS = {"all": "tab:red", "future": "tab:orange", "ahead": "tab:purple", "beta0": "tab:brown",
+                  "rawstep2": "tab:olive", "ddpg_her": "tab:blue"}
+KL_ON = ("all", "future", "ahead")
+SUBGOAL_PROTOCOL, SUBGOAL_EPOCHS, SCORE_EPOCHS = "blocks1", 20, (16, 20)
+SUBGOAL_THRESHOLDS = (0.3, 0.45, 0.6, 0.9)
+DECISION_SEEDS, TARGET_SEEDS = (1, 2, 3), (1, 2, 3, 4, 5)
+BC_MEAN_SINCE = "6326d9b"  # gcqs.py's BC term is on the mean action by default from this commit on
+SEED_STYLES = [("o", "-", "tab:cyan"), ("s", "--", "tab:green"), ("^", ":", "tab:pink"),
+               ("D", "-.", "tab:grey"), ("v", (0, (5, 1)), "gold")]  # marker, line style, colour per seed
+
+
+def manifest_of(run):
+    path = Path(run["dir"]) / "manifest.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def bc_form(run):
+    """The action a gcqs run's BC term used ("mean", "sample" or None: unknown): `--bc-action` in its
+    manifest's extra_args (or command), else the folder's -bcmean / -bcsample tag, else the default at
+    the run's commit (mean from BC_MEAN_SINCE on, the sampled action before; asks git)."""
+    manifest = manifest_of(run)
+    flags = f"{manifest.get('extra_args') or ''} {manifest.get('command') or ''}"
+    match = re.search(r"--bc-action[ =](\w+)", flags)
+    if match:
+        return match.group(1)
+    tag = re.search(r"-bc(mean|sample)(?:-|_seed)", Path(run["dir"]).name)
+    if tag:
+        return tag.group(1)
+    commit = manifest.get("commit")
+    if not commit:
+        return None
+    try:
+        rc = subprocess.run(["git", "-C", str(ROOT), "merge-base", "--is-ancestor", BC_MEAN_SINCE, commit],
+                            capture_output=True, timeout=30).returncode
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return {0: "mean", 1: "sample"}.get(rc)
+
+
+def reading_runs(name, runs, ablations, seeds):
+    """{seed: run} of a reading on SUBGOAL_PROTOCOL, and notes (runs left out, manifests that disagree)."""
+    where, names, _ = READINGS[name]
+    source = runs if where == "results" else ablations
+    chosen, notes = {}, []
+    for seed in seeds:
+        candidates = []
+        for run_name in names:
+            run = source.get((SUBGOAL_PROTOCOL, run_name, seed))
+            if run is None or not run["rows"]:
+                continue
+            label = f"{run_name}_seed{seed}"
+            if name == "beta0" and (form := bc_form(run)) != "mean":
+                commit = (manifest_of(run).get("commit") or "?")[:7]
+                notes.append(f"beta0: {label} left out: its BC term is on the "
+                             + {"sample": "sampled action", None: "an unknown action (no --bc-action, commit unknown)"}
+                             .get(form, f"{form} action")
+                             + f" (extra_args `{manifest_of(run).get('extra_args', '')}`, commit {commit}; "
+                             f"the default is the mean action since {BC_MEAN_SINCE})")
+                continue
+            candidates.append((len(run["rows"]) >= SUBGOAL_EPOCHS, len(run["rows"]), label, run))
+        if not candidates:
+            continue
+        candidates.sort(key=lambda c: c[:2], reverse=True)
+        chosen[seed] = {**candidates[0][3], "label": candidates[0][2]}
+        for _, _, label, _ in candidates[1:]:
+            notes.append(f"{name}: {label} left out: seed {seed} is already {candidates[0][2]}")
+        flag = READING_FLAGS.get(name)
+        extra = manifest_of(chosen[seed]).get("extra_args")
+        if flag and extra is not None and flag not in extra:
+            notes.append(f"{name}: {candidates[0][2]}'s manifest has extra_args `{extra}`, not `{flag}`")
+    return chosen, notes
+
+
+def reading_summary(name, seed_runs, seeds):
+    """Episodes to SUBGOAL_THRESHOLDS, final success and decision score of one reading's seeds.
+    The seed-mean curve is over its complete seeds (SUBGOAL_EPOCHS epochs; later epochs are cut), or,
+    where it has none, over its partial ones up to their common length; the score over complete ones."""
+    rows = {seed: run["rows"][:SUBGOAL_EPOCHS] for seed, run in sorted(seed_runs.items())}
+    complete = [s for s, r in rows.items() if len(r) >= SUBGOAL_EPOCHS]
+    partial = {s: len(r) for s, r in rows.items() if len(r) < SUBGOAL_EPOCHS}
+    summary = {"name": name, "seeds": list(rows), "complete": complete, "partial": partial,
+               "missing": [s for s in seeds if s not in rows], "labels": {s: seed_runs[s].get("label") for s in rows},
+               "dirs": {s: seed_runs[s]["dir"] for s in rows},
+               "rows": rows, "mean_seeds": complete or list(rows), "reached": {}, "per_seed": {},
+               "final": None, "per_seed_final": {}, "score": None, "per_seed_score": {}, "curve": None}
+    if not rows:
+        return summary
+    own = {s: (np.array([[row["success_rate"] for row in r]]), np.array([row["episodes"] for row in r]))
+           for s, r in rows.items()}
+    success, episodes = success_matrix([{"rows": rows[s]} for s in summary["mean_seeds"]])
+    summary["curve"] = (episodes, success)
+    for thr in SUBGOAL_THRESHOLDS:
+        summary["reached"][thr] = episodes_to(success, episodes, thr)
+        summary["per_seed"][thr] = {s: episodes_to(sc, ep, thr) for s, (sc, ep) in own.items()}
+    summary["final"] = float(success[:, -1].mean())
+    summary["per_seed_final"] = {s: (float(sc[0, -1]), sc.shape[1]) for s, (sc, _) in own.items()}
+    lo, hi = SCORE_EPOCHS
+    summary["per_seed_score"] = {s: float(own[s][0][0, lo - 1:hi].mean()) for s in complete}
+    if complete:
+        summary["score"] = float(np.mean(list(summary["per_seed_score"].values())))
+    return summary
+
+
+def _seed_mark(summary, seed):
+    return f"s{seed}*" if seed in summary["partial"] else f"s{seed}"
+
+
+def reading_table_row(summary):
+    name = summary["name"]
+    runs = " + ".join(READINGS[name][1]) if name in READINGS else name
+    if not summary["seeds"]:
+        return f"| {name} | {runs} | none (missing {', '.join(map(str, summary['missing']))}) | - |" \
+               + " - |" * (len(SUBGOAL_THRESHOLDS) + 2)
+    seeds = ", ".join(map(str, summary["seeds"]))
+    extra = [f"{s} partial: {n} of {SUBGOAL_EPOCHS} epochs" for s, n in summary["partial"].items()]
+    if summary["missing"]:
+        extra.append(f"missing {', '.join(map(str, summary['missing']))}")
+    if extra:
+        seeds += f" ({'; '.join(extra)})"
+    episodes, success = summary["curve"]
+    mean_over = f"{', '.join(map(str, summary['mean_seeds']))} ({len(episodes)} ep.)"
+    cells = []
+    for thr in SUBGOAL_THRESHOLDS:
+        reached = summary["reached"][thr]
+        per = ", ".join(f"{_seed_mark(summary, s)} {'-' if e is None else e}"
+                        for s, e in summary["per_seed"][thr].items())
+        cells.append(f"{'-' if reached is None else reached} ({per})")
+    per = ", ".join(f"{_seed_mark(summary, s)} {v:.2f}" + (f" @{n}" if s in summary["partial"] else "")
+                    for s, (v, n) in summary["per_seed_final"].items())
+    cells.append(f"{summary['final']:.2f} ({per})")
+    if summary["score"] is None:
+        cells.append("- (no complete seed)")
+    else:
+        per = ", ".join(f"s{s} {v:.3f}" for s, v in summary["per_seed_score"].items())
+        cells.append(f"{summary['score']:.3f} ({per})")
+    return f"| {name} | {runs} | {seeds} | {mean_over} | " + " | ".join(cells) + " |"
+
+
+def reading_table(summaries):
+    head = ("| reading | runs | seeds | mean over seeds | "
+            + " | ".join(f"episodes to {t}" for t in SUBGOAL_THRESHOLDS)
+            + f" | final success | decision score (epochs {SCORE_EPOCHS[0]}-{SCORE_EPOCHS[1]}) |")
+    return [head, "|" + "---|" * (6 + len(SUBGOAL_THRESHOLDS))] + [reading_table_row(s) for s in summaries]
+
+
+def _gaps(summary, seeds):
+    """What a reading lacks of `seeds`: missing and partial seeds, as text ('' when complete)."""
+    missing = [s for s in seeds if s not in summary["seeds"]]
+    partial = [s for s in seeds if s in summary["partial"]]
+    parts = []
+    if missing:
+        parts.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))} missing")
+    parts += [f"seed {s} partial ({summary['partial'][s]} of {SUBGOAL_EPOCHS} epochs)" for s in partial]
+    return "; ".join(parts)
+
+
+def decide_default(summaries):
+    """(decided reading or None, text): the KL-on reading with the highest decision score on seeds 1-3."""
+    gaps = {s["name"]: _gaps(s, DECISION_SEEDS) for s in summaries if s["name"] in KL_ON}
+    scores = {s["name"]: s["score"] for s in summaries if s["name"] in KL_ON}
+    lines = [f"Decision rule: among the readings with the KL on ({', '.join(KL_ON)}), the one with the highest "
+             f"seed-mean test success over epochs {SCORE_EPOCHS[0]}-{SCORE_EPOCHS[1]} on seeds "
+             f"{DECISION_SEEDS[0]}-{DECISION_SEEDS[-1]} becomes the default."]
+    lacking = [f"{name}: {gap}" for name, gap in gaps.items() if gap]
+    scored = sorted(((v, n) for n, v in scores.items() if v is not None), reverse=True)
+    so_far = ", ".join(f"{n} {v:.3f}" for v, n in scored)
+    if lacking:
+        lines.append(f"Decision: not decidable yet: {'; '.join(lacking)}.")
+        if so_far:
+            lines.append(f"(So far, on the complete seeds there are, not a decision: {so_far}.)")
+        return None, lines
+    best = max(scores.values())
+    winners = [n for n, v in scores.items() if v == best]
+    if len(winners) > 1:
+        lines.append(f"Decision: a tie between {' and '.join(winners)} at {best:.3f} ({so_far}); "
+                     f"the rule does not pick one.")
+        return None, lines
+    lines.append(f"Decision: **{winners[0]}** becomes the default ({so_far}).")
+    return winners[0], lines
+
+
+def target_check(default, ddpg):
+    """Lines of the 5-seed target: `default` reaches 0.9 on >= 4 of 5 seeds within SUBGOAL_EPOCHS
+    epochs, and its seed-mean curve reaches 0.6 in no more episodes than ddpg_her's."""
+    name = default["name"]
+    per = default["per_seed"].get(0.9, {})
+    reached = [s for s in TARGET_SEEDS if per.get(s) is not None]
+    failed = [s for s in TARGET_SEEDS if s in default["complete"] and per.get(s) is None]
+    a, b = default["reached"].get(0.6), ddpg["reached"].get(0.6)
+    lines = [f"Target: {name} reaches 0.9 on at least 4 of 5 seeds within {SUBGOAL_EPOCHS} epochs, and its "
+             f"seed-mean curve reaches 0.6 in no more episodes than DDPG+HER's."]
+    fmt = lambda e: "not reached" if e is None else f"{e} episodes"  # noqa: E731
+    plural = lambda seeds: f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"  # noqa: E731
+    facts = (f"0.9 within {SUBGOAL_EPOCHS} epochs: reached on {len(reached)} of the {len(default['seeds'])} "
+             f"{name} seeds present" + (f" ({plural(reached)})" if reached else "")
+             + (f", not reached on complete {plural(failed)}" if failed else "")
+             + f"; seed-mean 0.6: {name} {fmt(a)}, ddpg_her {fmt(b)}")
+    needs = sorted({s for summary in (default, ddpg) for s in TARGET_SEEDS if s not in summary["complete"]})
+    who = "; ".join(f"{s['name']}: {g}" for s in (default, ddpg) if (g := _gaps(s, TARGET_SEEDS)))
+    if len(failed) > len(TARGET_SEEDS) - 4:
+        lines.append(f"Status: **not met**, whatever the seeds still to come give ({facts})."
+                     + (f" The table still needs seeds {', '.join(map(str, needs))} ({who})." if needs else ""))
+    elif needs:
+        lines.append(f"Status: needs seeds {', '.join(map(str, needs))} ({who}). So far: {facts}.")
+    else:
+        ok90 = len(reached) >= 4
+        ok60 = a is not None and (b is None or a <= b)
+        verdict = "met" if ok90 and ok60 else "not met"
+        lines.append(f"Status: **{verdict}** ({facts}; 0.9 part {'met' if ok90 else 'not met'}, 0.6 part "
+                     f"{'met' if ok60 else 'not met'}).")
+    return lines
+
+
+def plot_readings(summaries, zero, out):
+    """subgoals.png: one panel per reading (each seed, seed mean, zero action), and a row of bars of
+    the episodes to SUBGOAL_THRESHOLDS of each reading's seed-mean curve."""
+    n = len(summaries)
+    fig = plt.figure(figsize=(3.6 * n, 8.2))
+    grid = fig.add_gridspec(2, n, height_ratios=(1.1, 1))
+    first = None
+    for col, summary in enumerate(summaries):
+        ax = fig.add_subplot(grid[0, col], sharey=first)
+        first = first or ax
+        name = summary["name"]
+        for seed, rows in summary["rows"].items():
+            marker, ls, color = SEED_STYLES[(seed - 1) % len(SEED_STYLES)]
+            x = [row["episodes"] for row in rows]
+            y = [row["success_rate"] for row in rows]
+            partial = seed in summary["partial"]
+            ax.plot(x, y, marker=marker, ls=ls, color=color, ms=3.5, lw=1.1, alpha=0.6 if partial else 0.9, zorder=3,
+                    label=f"seed {seed}" + (f" (partial, {len(rows)} ep.)" if partial else ""))
+        if summary["curve"] is not None:
+            episodes, success = summary["curve"]
+            ax.plot(episodes, success.mean(0), color=READING_COLORS.get(name, "black"), lw=3.2, zorder=2,
+                    label=f"mean of seeds {', '.join(map(str, summary['mean_seeds']))}")
+        else:
+            ax.text(0.5, 0.5, "no runs yet", transform=ax.transAxes, ha="center", va="center", fontsize=11)
+        if zero is not None and len(zero):
+            level = zero[:, :SUBGOAL_EPOCHS].mean(0)
+            ax.plot(np.arange(1, len(level) + 1) * 1000, level, color="grey", ls="--", lw=1, label="zero action")
+        for thr in SUBGOAL_THRESHOLDS:
+            ax.axhline(thr, color="black", lw=0.4, alpha=0.3)
+        missing = f", missing {', '.join(map(str, summary['missing']))}" if summary["missing"] else ""
+        ax.set_title(f"{name}: {READINGS.get(name, ('', '', ''))[2]}\n{len(summary['seeds'])} seed(s){missing}",
+                     fontsize=9)
+        ax.set(xlabel="episodes", xlim=(0, SUBGOAL_EPOCHS * 1000 + 500), ylim=(-0.02, 1.02))
+        if col == 0:
+            ax.set_ylabel(f"test success, FetchPush-v4 {SUBGOAL_PROTOCOL}")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper left")
+    ax = fig.add_subplot(grid[1, :])
+    width = 0.8 / n
+    for i, summary in enumerate(summaries):
+        x = np.arange(len(SUBGOAL_THRESHOLDS)) + (i - (n - 1) / 2) * width
+        values = [summary["reached"].get(t) or 0 for t in SUBGOAL_THRESHOLDS]
+        n_ep = 0 if summary["curve"] is None else len(summary["curve"][0])
+        ax.bar(x, values, width, color=READING_COLORS.get(summary["name"]),
+               label=f"{summary['name']} (" + (f"mean of {len(summary['mean_seeds'])} seed(s), {n_ep} ep.)"
+                                               if n_ep else "no runs)"))
+        for xi, t in zip(x, SUBGOAL_THRESHOLDS):
+            if summary["reached"].get(t) is None:
+                ax.plot(xi, 250, marker="x", color=READING_COLORS.get(summary["name"]), ms=7, mew=2)
+                ax.text(xi, 600, "no runs" if n_ep == 0 else f"not reached in {n_ep * 1000}", rotation=90,
+                        ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(np.arange(len(SUBGOAL_THRESHOLDS)), [f"success {t}" for t in SUBGOAL_THRESHOLDS])
+    ax.set(ylabel="episodes to reach (seed-mean curve)", ylim=(0, SUBGOAL_EPOCHS * 1000 * 1.05),
+           title="episodes until the seed-mean test success first reaches each level (x: not reached / no runs)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, ncol=min(n, 6), loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out / "subgoals.png", dpi=100)
+    plt.close(fig)
+
+
+def plot_subgoal_readings(runs, ablations, zero, out, default_reading="all"):
+    """subgoals.png and subgoals.md from results (`runs`) and ablation runs (`ablations`), as
+    load_results gives them. Returns {"summaries", "decision", "target", "notes", "text"}."""
+    notes, summaries = [], []
+    for name in READINGS:
+        chosen, reading_notes = reading_runs(name, runs, ablations, DECISION_SEEDS)
+        notes += reading_notes
+        summaries.append(reading_summary(name, chosen, DECISION_SEEDS))
+    for summary in summaries:
+        if summary["missing"]:
+            notes.append(f"missing: {summary['name']} seed(s) {', '.join(map(str, summary['missing']))} "
+                         f"({' / '.join(f'{n}_seed*' for n in READINGS[summary['name']][1])})")
+        for seed, n in summary["partial"].items():
+            done = manifest_of({"dir": summary["dirs"][seed]}).get("complete")
+            notes.append(f"partial: {summary['name']} seed {seed} ({summary['labels'][seed]}) has {n} of "
+                         f"{SUBGOAL_EPOCHS} epochs" + (" (manifest: complete false)" if done is False else "")
+                         + "; drawn, left out of the decision score")
+    decision, decision_lines = decide_default(summaries)
+    plot_readings(summaries, zero, out)
+    lines = [f"# GCQS readings, FetchPush-v4 {SUBGOAL_PROTOCOL} (seeds {', '.join(map(str, DECISION_SEEDS))})", ""]
+    lines += reading_table(summaries)
+    lines += ["", "Episodes: at the first epoch whose seed-mean success reaches the threshold (the mean over the "
+              "complete seeds, or over the partial ones up to their common length where a reading has no complete "
+              "seed); in brackets each seed's own crossing (-: not reached). Final success: at the last epoch of "
+              "the mean curve, each seed at its own last epoch (@n: a partial run's epochs). Decision score: mean "
+              f"test success over epochs {SCORE_EPOCHS[0]}-{SCORE_EPOCHS[1]}, complete seeds only. "
+              "s<n>*: a partial run.", ""]
+    lines += decision_lines
+    # default vs DDPG+HER over seeds 1-5
+    target = None
+    lines += ["", "## default vs DDPG+HER over 5 seeds", ""]
+    if default_reading not in READINGS or default_reading == "ddpg_her":
+        lines.append(f"`--default-reading {default_reading}` is not a GCQS reading "
+                     f"({', '.join(n for n in READINGS if n != 'ddpg_her')}).")
+    else:
+        five = []
+        for name in (default_reading, "ddpg_her"):
+            chosen, five_notes = reading_runs(name, runs, ablations, TARGET_SEEDS)
+            notes += [n for n in five_notes if n not in notes]
+            five.append(reading_summary(name, chosen, TARGET_SEEDS))
+        where = READINGS[default_reading]
+        folder = "results" if where[0] == "results" else "ablations"
+        lines.append(f"Default reading: {default_reading} (`--default-reading`), seeds 1-5 from the {folder} folder "
+                     f"({' / '.join(f'{SUBGOAL_PROTOCOL}/{n}_seed*' for n in where[1])}); "
+                     f"ddpg_her from results ({SUBGOAL_PROTOCOL}/ddpg_her_seed*).")
+        lines += [""] + reading_table(five) + [""]
+        target = target_check(*five)
+        lines += target
+    if decision is not None and decision != default_reading:
+        lines.append(f"(The decision above picks {decision}: run with `--default-reading {decision}`.)")
+    if notes:
+        lines += ["", "Notes:"] + [f"- {note}" for note in notes]
+    text = "\n".join(lines) + "\n"
+    (out / "subgoals.md").write_text(text)
+    return {"summaries": summaries, "decision": decision, "target": target, "notes": notes, "text": text}
+
+
+
 def main(args):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -376,12 +733,17 @@ def main(args):
     plot_thresholds(table, args.thresholds, out)
     print(text)
     names = "success.png, episodes_to_threshold.png, relabel_offsets.png, successful_lengths.png"
-    if args.ablations and not args.runs and Path(args.ablations).is_dir():
-        drawn, ablation_notes = plot_ablations(runs, load_results(args.ablations), out)
+    ablations = load_results(args.ablations) if args.ablations and Path(args.ablations).is_dir() else {}
+    if ablations and not args.runs:
+        drawn, ablation_notes = plot_ablations(runs, ablations, out)
         for note in ablation_notes:
             print(note)
         if drawn:
             names += ", ablations.png, ablations.md"
+    if args.subgoal_readings and not args.runs:
+        readings = plot_subgoal_readings(runs, ablations, zero, out, args.default_reading)
+        print(readings["text"])
+        names += ", subgoals.png, subgoals.md"
     print(f"figures in {out}: {names}")
     return table, notes
 

@@ -25,7 +25,7 @@ CURVES = {
 
 
 def write_run(folder, success):
-    folder.mkdir(parents=True)
+    folder.mkdir(parents=True, exist_ok=True)
     with open(folder / "progress.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["epoch", "episodes", "updates", "success_rate"])
         w.writeheader()
@@ -122,3 +122,147 @@ def test_ablations_are_drawn_beside_their_base_runs_and_gaps_named(tmp_path):
         "| blocks1 gcqs-beta0 seed 1 | 2 | 2000 | not reached | not reached | 0.30 | - |"
     # gcqs seed 1: 0.1, 0.2, 0.5, 0.7 -> 0.3 and 0.45 at 3000, 0.6 at 4000
     assert rows["blocks1 gcqs seed 1"] == "| blocks1 gcqs seed 1 | 4 | 3000 | 3000 | 4000 | 0.70 | - |"
+
+
+# GCQS readings on blocks1 (subgoals.png / subgoals.md): 20 epochs each, success per epoch
+READING_RUNS = {
+    ("results", "gcqs", 1): [0.1] * 10 + [0.5] * 10,
+    ("results", "gcqs", 2): [0.1] * 10 + [0.4] * 10,
+    ("results", "gcqs", 3): [0.1] * 12 + [0.7] * 8,
+    ("results", "ddpg_her", 1): [0.1] * 9 + [0.95] * 11,
+    ("results", "ddpg_her", 2): [0.1] * 9 + [0.95] * 11,
+    ("results", "ddpg_her", 3): [0.1] * 9 + [0.95] * 11,
+    ("ablations", "gcqs-sgfuture", 1): [0.1] * 8 + [0.95] * 12,
+    ("ablations", "gcqs-sgfuture", 2): [0.1] * 8 + [0.95] * 12,
+    ("ablations", "gcqs-sgfuture", 3): [0.1] * 8 + [0.85] * 12,
+    ("ablations", "gcqs-sgahead", 1): [0.1] * 3 + [0.95] * 7 + [0.8] * 10,  # fastest, but lower at the end
+    ("ablations", "gcqs-sgahead", 2): [0.1] * 3 + [0.95] * 7 + [0.8] * 10,
+    ("ablations", "gcqs-sgahead", 3): [0.1] * 3 + [0.95] * 7 + [0.8] * 10,
+    ("ablations", "gcqs-beta0-bcmean", 1): [0.2] * 20,
+    ("ablations", "gcqs-beta0", 1): [0.99] * 20,  # BC on the sampled action: not the beta0 reading
+    ("ablations", "gcqs-beta0", 2): [0.6] * 20,
+    ("ablations", "gcqs-rawstep2", 1): [0.5] * 20,
+    ("ablations", "gcqs-rawstep2", 2): [0.8] * 20,
+    ("ablations", "gcqs-rawstep2", 3): [0.1] * 9 + [0.99],  # in progress: 10 of 20 epochs
+}
+READING_EXTRA = {"gcqs": "", "ddpg_her": "", "gcqs-sgfuture": "--subgoals future",
+                 "gcqs-sgahead": "--subgoals ahead", "gcqs-beta0-bcmean": "--beta 0 --bc-action mean",
+                 "gcqs-rawstep2": "--step2-raw-goals"}
+
+
+def make_reading_tree(tmp_path, runs=READING_RUNS):
+    folders = {"results": tmp_path / "results", "ablations": tmp_path / "ablations"}
+    for (where, name, seed), success in runs.items():
+        folder = folders[where] / "blocks1" / f"{name}_seed{seed}"
+        write_run(folder, success)
+        extra = READING_EXTRA.get(name, "--beta 0 --bc-action " + ("sample" if seed == 1 else "mean"))
+        (folder / "manifest.json").write_text(json.dumps({"extra_args": extra, "complete": len(success) >= 20}))
+    folders["results"].mkdir(parents=True, exist_ok=True)
+    (folders["results"] / "zero_action.json").write_text(json.dumps({str(s): [0.05] * 20 for s in range(1, 6)}))
+    return folders["results"], folders["ablations"]
+
+
+def md_rows(text):
+    """{first cell: line} of a markdown table's rows, the first table where a name repeats."""
+    rows = {}
+    for line in text.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0].lstrip("| "), line)
+    return rows
+
+
+def test_subgoal_readings_table_and_decision(tmp_path, capsys):
+    results, ablations = make_reading_tree(tmp_path)
+    out = tmp_path / "fig"
+    plot.main(plot.Args(results=str(results), ablations=str(ablations), out=str(out), expected=("blocks1:20",)))
+    assert (out / "subgoals.png").stat().st_size > 20_000
+    text = (out / "subgoals.md").read_text()
+    assert text in capsys.readouterr().out
+    table, five = text.split("## default vs DDPG+HER over 5 seeds")
+    rows = md_rows(table)
+    # all: mean 0.1 (epochs 1-10), (0.5 + 0.4 + 0.1) / 3 = 0.33 (11-12), (0.5 + 0.4 + 0.7) / 3 = 0.53 (13-20)
+    assert rows["all"] == ("| all | gcqs | 1, 2, 3 | 1, 2, 3 (20 ep.) | 11000 (s1 11000, s2 11000, s3 13000) | "
+                           "13000 (s1 11000, s2 -, s3 13000) | - (s1 -, s2 -, s3 13000) | - (s1 -, s2 -, s3 -) | "
+                           "0.53 (s1 0.50, s2 0.40, s3 0.70) | 0.533 (s1 0.500, s2 0.400, s3 0.700) |")
+    # future: mean (0.95 + 0.95 + 0.85) / 3 = 0.917 from epoch 9; ahead: 0.95 from epoch 4, 0.8 over epochs 11-20
+    assert rows["future"] == ("| future | gcqs-sgfuture | 1, 2, 3 | 1, 2, 3 (20 ep.) | "
+                              "9000 (s1 9000, s2 9000, s3 9000) | 9000 (s1 9000, s2 9000, s3 9000) | "
+                              "9000 (s1 9000, s2 9000, s3 9000) | "
+                              "9000 (s1 9000, s2 9000, s3 -) | 0.92 (s1 0.95, s2 0.95, s3 0.85) | "
+                              "0.917 (s1 0.950, s2 0.950, s3 0.850) |")
+    assert " | 4000 (s1 4000, s2 4000, s3 4000) | " in rows["ahead"] and rows["ahead"].endswith(
+        " | 0.800 (s1 0.800, s2 0.800, s3 0.800) |")
+    # beta0: seed 1 from gcqs-beta0-bcmean (0.2), seed 2 from gcqs-beta0 (0.6, BC mean); gcqs-beta0_seed1 is left out
+    assert rows["beta0"] == ("| beta0 | gcqs-beta0 + gcqs-beta0-bcmean | 1, 2 (missing 3) | 1, 2 (20 ep.) | "
+                             "1000 (s1 -, s2 1000) | - (s1 -, s2 1000) | - (s1 -, s2 1000) | - (s1 -, s2 -) | "
+                             "0.40 (s1 0.20, s2 0.60) | 0.400 (s1 0.200, s2 0.600) |")
+    assert "beta0: gcqs-beta0_seed1 left out: its BC term is on the sampled action" in text
+    # rawstep2: seed 3 is partial: drawn and named, out of the mean curve and of the score (0.5 + 0.8) / 2
+    assert rows["rawstep2"] == ("| rawstep2 | gcqs-rawstep2 | 1, 2, 3 (3 partial: 10 of 20 epochs) | "
+                                "1, 2 (20 ep.) | 1000 (s1 1000, s2 1000, s3* 10000) | "
+                                "1000 (s1 1000, s2 1000, s3* 10000) | "
+                                "1000 (s1 -, s2 1000, s3* 10000) | - (s1 -, s2 -, s3* 10000) | "
+                                "0.65 (s1 0.50, s2 0.80, s3* 0.99 @10) | 0.650 (s1 0.500, s2 0.800) |")
+    assert ("partial: rawstep2 seed 3 (gcqs-rawstep2_seed3) has 10 of 20 epochs (manifest: complete false); "
+            "drawn, left out of the decision score") in text
+    assert "missing: beta0 seed(s) 3" in text
+    # the decision: the highest score among all (0.533), future (0.917), ahead (0.800), not the fastest (ahead)
+    assert ("among the readings with the KL on (all, future, ahead), the one with the highest seed-mean test success "
+            "over epochs 16-20 on seeds 1-3 becomes the default") in table
+    assert "Decision: **future** becomes the default (future 0.917, ahead 0.800, all 0.533)." in table
+    assert "(The decision above picks future: run with `--default-reading future`.)" in text
+    # five seeds, default all: 0.9 on none of its 3 complete seeds, so not met whatever seeds 4, 5 give
+    assert "Status: **not met**, whatever the seeds still to come give" in five
+    assert "needs seeds 4, 5 (all: seeds 4, 5 missing; ddpg_her: seeds 4, 5 missing)" in five
+    assert md_rows(five)["all"] == rows["all"].replace("| 1, 2, 3 |", "| 1, 2, 3 (missing 4, 5) |", 1)
+
+
+def test_subgoal_readings_not_decidable_names_what_is_missing(tmp_path):
+    runs = {k: v for k, v in READING_RUNS.items() if k[1] != "gcqs-sgahead"}  # no ahead reading at all
+    runs["ablations", "gcqs-sgfuture", 3] = [0.1] * 12  # in progress
+    results, ablations = make_reading_tree(tmp_path, runs)
+    out = tmp_path / "fig"
+    out.mkdir()
+    got = plot.plot_subgoal_readings(plot.load_results(results), plot.load_results(ablations),
+                                     np.full((3, 20), 0.05), out, default_reading="future")
+    assert got["decision"] is None
+    assert ("Decision: not decidable yet: future: seed 3 partial (12 of 20 epochs); ahead: seeds 1, 2, 3 missing."
+            in got["text"])
+    assert "(So far, on the complete seeds there are, not a decision: future 0.950, all 0.533.)" in got["text"]
+    assert "missing: ahead seed(s) 1, 2, 3 (gcqs-sgahead_seed*)" in got["notes"]
+    rows = md_rows(got["text"])
+    assert rows["ahead"] == "| ahead | gcqs-sgahead | none (missing 1, 2, 3) | - | - | - | - | - | - | - |"
+    # future without seed 3's partial run in its curve: seeds 1, 2 at 0.95 from epoch 9
+    assert rows["future"].startswith("| future | gcqs-sgfuture | 1, 2, 3 (3 partial: 12 of 20 epochs) | "
+                                     "1, 2 (20 ep.) | 9000 (s1 9000, s2 9000, s3* -) |")
+    # five seeds, default future: 0.9 on 2 seeds so far, 3 still open: needs seeds 3, 4, 5
+    assert got["target"][-1].startswith("Status: needs seeds 3, 4, 5 (future: seeds 4, 5 missing; seed 3 partial "
+                                        "(12 of 20 epochs); ddpg_her: seeds 4, 5 missing). So far: 0.9 within 20 "
+                                        "epochs: reached on 2 of the 3 future seeds present (seeds 1, 2)")
+    assert (out / "subgoals.png").stat().st_size > 20_000
+
+
+def test_subgoal_readings_five_seed_target(tmp_path):
+    runs = dict(READING_RUNS)
+    for seed in (4, 5):
+        runs["ablations", "gcqs-sgfuture", seed] = [0.1] * 8 + [0.95] * 12
+        runs["results", "ddpg_her", seed] = [0.1] * 9 + [0.95] * 11
+    results, ablations = make_reading_tree(tmp_path, runs)
+    out = tmp_path / "fig"
+    out.mkdir()
+    loaded = plot.load_results(results), plot.load_results(ablations)
+    got = plot.plot_subgoal_readings(*loaded, None, out, default_reading="future")
+    # future: 0.9 on seeds 1, 2, 4, 5 (4 of 5); seed-mean 0.6 at 9000 episodes, ddpg_her's at 10000
+    assert got["target"][-1] == ("Status: **met** (0.9 within 20 epochs: reached on 4 of the 5 future seeds present "
+                                 "(seeds 1, 2, 4, 5), not reached on complete seed 3; seed-mean 0.6: future 9000 "
+                                 "episodes, ddpg_her 10000 episodes; 0.9 part met, 0.6 part met).")
+    five = md_rows(got["text"].split("## default vs DDPG+HER over 5 seeds")[1])
+    assert five["future"].startswith("| future | gcqs-sgfuture | 1, 2, 3, 4, 5 | 1, 2, 3, 4, 5 (20 ep.) | 9000 (")
+    assert five["ddpg_her"].startswith("| ddpg_her | ddpg_her | 1, 2, 3, 4, 5 | 1, 2, 3, 4, 5 (20 ep.) | 10000 (")
+    # the readings table stays on seeds 1-3
+    assert md_rows(got["text"])["future"].startswith("| future | gcqs-sgfuture | 1, 2, 3 | 1, 2, 3 (20 ep.) |")
+    # ddpg_her one epoch faster to 0.6 than future: the 0.6 part fails
+    for seed in range(1, 6):
+        write_run(results / "blocks1" / f"ddpg_her_seed{seed}", [0.1] * 7 + [0.95] * 13)
+    got = plot.plot_subgoal_readings(plot.load_results(results), loaded[1], None, out, default_reading="future")
+    assert got["target"][-1].startswith("Status: **not met** (") and "0.6 part not met" in got["target"][-1]
