@@ -1,64 +1,27 @@
-# GCQS on the paper's long-horizon AntMazes (Section 6.2, Fig. 7), in one file. Docs: the docstring below
-"""GCQS (Algorithm 1) on the ant mazes of Section 6.2, built on gymnasium-robotics `AntMaze_*-v5`.
+# GCQS on the paper's long-horizon AntMazes (Section 6.2, Fig. 7), in one file. Docs: docs/antmaze.md
+"""GCQS (Algorithm 1) on the ant mazes of Section 6.2, built on gymnasium-robotics `AntMaze_*-v5`:
+`python antmaze_gcqs.py --maze U`. The algorithm is gcqs.py's, in gcqs.py's reading order: Args,
+mazes and env, normaliser, replay buffer and `future` relabeller, K subgoals (Eq. 14), actor and
+twin-Q critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14). Below the banner
+"Running it" sit checkpoints, many workers and input checks. A comment "# Shared by a.py, b.py"
+heads pieces that those scripts carry identically (tests/test_shared_pieces.py).
 
-    python antmaze_gcqs.py --maze U
-
-Reading guide: Args -> mazes and env factory -> normaliser -> replay buffer, `future` relabeller
-and K-subgoal sampler -> actor and twin-Q critic -> one update (Algorithm 1, lines 9-13) -> the
-training loop. The algorithm is gcqs.py's; this file carries its own copy of every piece.
-
-Mazes (`--maze`):
-- U, S, Pi, Omega: the layouts of the subgoal-method benchmark the paper tests on (HIGL / PIG /
-  BEAG), drawn through gymnasium-robotics' `maze_map`.
-- UMaze, Medium, Large: gymnasium-robotics' own layouts, tested from the corner cell (1, 1) to the
-  far corner: (3, 1), (6, 6), (7, 9).
-- The paper never defines its "L" maze; `Large` stands in for it (`--maze L` is accepted as an
-  alias, with a notice).
-- Cells are 4 x 4 (gymnasium fixes `maze_size_scaling` at 4); the benchmark's cells are 8 (its
-  U also exists at 4). gymnasium's success radius is 0.45 against the benchmark's 2.5: 0.11 of a
-  cell instead of 0.31, a tighter target in a maze half as long for the same ant (the paper's
-  Appendix C gives 0.1, in no stated unit). `--success-radius 1.25` gives the benchmark's radius
-  per cell size. gymnasium's ant acts in [-1, 1]; the benchmark's ant model in +-30.
-
-Episodes:
-- Training: gymnasium's own draw, a goal in a random free cell and a start in another random free
-  cell ("a random goal from a random location"). Test: from the layout's start cell to its goal
-  cell ("the most difficult setting"), through reset options `reset_cell` / `goal_cell`. Both
-  positions get gymnasium's uniform noise of +-1 (a quarter cell) around the cell centre.
-- One goal per episode: `continuing_task=True, reset_target=False`. With `reset_target=True`
-  gymnasium draws a new goal whenever the ant reaches the current one (read from maze_v4.py's
-  `update_goal` and tested; its docstring says the reverse), and `continuing_task=False` ends the
-  episode at the goal. So every episode runs exactly T steps towards one goal.
-- Success: within `--success-radius` of the goal at any step of the episode. Rewards are the
-  Fetch tasks' -1 / 0 at that radius (gymnasium's sparse AntMaze reward is 0 / 1).
-- T (`--max-episode-steps`): 500 for U and 1000 for S, Pi, Omega (the paper); gymnasium's
-  registered 700 / 1000 / 1000 for UMaze, Medium, Large.
-
-Observations: the torso's x, y (the achieved goal) followed by gymnasium's 27 ant values (torso
-height and orientation, 8 joint angles, 14 velocities): 29 values, the benchmark's 30-d state
-less its time feature t/1000. gymnasium leaves x, y out of `observation`; without them neither
-network would know where the ant is. `--contact-forces` adds gymnasium's 78 contact forces (107).
-
-Where this script differs from gcqs.py:
-- The prior of Eq. (14) takes K = `--n-subgoals` achieved goals per sample, drawn uniformly with
-  replacement from the episode's T+1, instead of all T+1 of them: the mixture density over K
-  draws is an unbiased estimate of the one over all T+1, and its rows per update are at most B*K,
-  whatever T is (all T+1 would be a million rows per update at batch 1024 and T = 1000).
-  `--subgoals` (gcqs.py's readings) filters the achieved goals before the draw: K draws from
-  ag[t+1..T] (`future`) or from those of them that ag[t] does not already reach (`ahead`).
-- Defaults per epoch: 50 cycles of 2 episodes and 40 updates (Table 1: 50 cycles, 40 batches,
-  2 rollouts per worker; the paper's 16 workers are one process here). A cycle is 1000 env steps
-  on U, as a Fetch cycle of 20 episodes x 50 steps, and an epoch 50,000 steps. 10 test episodes
-  per epoch (Table 1).
-- Memory: the buffer is 160 MiB at its default 1M transitions, whatever T; building a batch and
-  the prior's forward are O(B*K) and O(chunk) (tested: no (B, T) array). A training process on U
-  sat at about 0.9 GB RSS in its first epochs here (benchmarks/antmaze_speed.py), before the
-  buffer's pages fill.
-
-Everything else is gcqs.py's (its docstring lists how that differs from the paper and the
-public code): Q-BC on relabelled goals (`--bc-action`), the KL step on the desired goal,
-normalised subgoals, mean actions in test episodes, `--n-update-blocks`, no warm-up, actions in
-[-1, 1].
+Where this script differs from the paper's benchmark (HIGL / PIG / BEAG) and from gcqs.py:
+- `--maze` U, S, Pi, Omega are the benchmark's layouts, through gymnasium's `maze_map`; UMaze, Medium,
+  Large are gymnasium's own (corner (1, 1) to the far corner). The paper's undefined "L" is `Large`.
+- Cells are 4 units (gymnasium's fixed scaling) against the benchmark's 8, the success radius 0.45
+  against 2.5 (`--success-radius 1.25` is the benchmark's per cell), the ant's actions [-1, 1] against +-30.
+- Training: a goal in a random free cell, a start in another. Test: the layout's start cell to its goal
+  cell. One goal per episode (`continuing_task=True, reset_target=False`; gymnasium's `reset_target=True`
+  redraws the goal once it is reached, whatever its docstring says), so every episode runs T steps.
+- Success: within the radius at any step of the episode; rewards are the Fetch tasks' -1 / 0 (gymnasium's
+  sparse AntMaze reward is 0 / 1).
+- Observation: the torso's x, y (the achieved goal), then gymnasium's 27 ant values (29; the benchmark's
+  30 less its time feature t/1000); `--contact-forces` keeps gymnasium's 78 contact forces.
+- The prior of Eq. (14) takes K = `--n-subgoals` draws, uniform with replacement, from the achieved goals
+  `--subgoals` allows, instead of all T+1: an unbiased estimate of the mixture, at most B*K rows per update.
+- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes.
+Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
 import csv
 import difflib
@@ -71,6 +34,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass
 from datetime import timedelta
+from types import SimpleNamespace
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -80,8 +44,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
-from gymnasium_robotics.envs.maze import maps
 import tyro
+from gymnasium_robotics.envs.maze import maps
 from torch.utils.tensorboard import SummaryWriter
 
 gym.register_envs(gymnasium_robotics)
@@ -99,45 +63,30 @@ class Args:
     cuda: bool = False
     """if toggled, run the networks on the GPU when one is present"""
     capture_video: bool = False
-    """if toggled, save a GIF of the first test episode of each epoch, seen from above, to
-    `runs/{run_name}/videos/` (headless: uses MUJOCO_GL=egl unless MUJOCO_GL is set; a frame
-    every 4 steps, 48 pixels a cell; software rendering here took 0.1 s a 240x240 frame)"""
+    """if toggled, save a GIF of each epoch's first test episode, from above, in `runs/{run_name}/videos/`"""
 
     maze: str = "U"
-    """the maze: U, S, Pi, Omega (the paper's benchmark layouts) or UMaze, Medium, Large
-    (gymnasium-robotics' own; L is an alias of Large)"""
+    """the maze: U, S, Pi, Omega (the paper's benchmark layouts) or UMaze, Medium, Large (gymnasium's; L: Large)"""
     max_episode_steps: Optional[int] = None
-    """T, steps of every training and test episode; default per maze: 500 for U, 1000 for S, Pi,
-    Omega (the paper), gymnasium's 700 for UMaze and 1000 for Medium, Large"""
+    """T, steps of every episode; default: U 500, S, Pi, Omega 1000 (the paper), UMaze 700, Medium, Large 1000"""
     contact_forces: bool = False
     """if toggled, the observation keeps gymnasium's 78 contact forces (107 values instead of 29)"""
     success_radius: float = 0.45
-    """distance to the goal that counts as reached, in rewards and success (gymnasium's 0.45 with
-    4-unit cells; the paper's benchmark uses 2.5 with 8-unit cells, i.e. 1.25 at this scale)"""
+    """distance to the goal that counts as reached (gymnasium's 0.45; the benchmark's 2.5 per 8-unit cell is 1.25)"""
     n_epochs: int = 20
-    """number of epochs (the paper gives no AntMaze number; 20 epochs are 1M env steps on U, about
-    the budget of BEAG's U-maze script: 100 epochs x 15 cycles of 600-step episodes plus 200
-    initial episodes, if a cycle collects one episode).
-    One U epoch took about 6 min here with one thread, 90% of it in updates"""
+    """number of epochs (the paper gives none for AntMaze; 20 are 1M env steps on U: docs/speed.md)"""
     n_cycles: int = 50
     """collect/update cycles per epoch (Table 1)"""
     num_envs: int = 2
-    """episodes collected per cycle, in parallel envs (Table 1: 2 rollouts per worker; gcqs.py's
-    20 would make a cycle 20 x T steps for the same 40 updates, 10x fewer updates per step than Fetch).
-    Under torchrun, per worker: a cycle collects WORLD_SIZE x num_envs episodes; Table 1's 16 workers
-    x 2 rollouts is `torchrun --nproc-per-node 16 antmaze_gcqs.py --batch-size 256`"""
+    """episodes collected per cycle, in parallel envs (Table 1: 2 per worker; per worker under torchrun)"""
     n_batches: int = 40
     """gradient updates in one block; the target networks take a Polyak step after each block"""
     n_update_blocks: int = 1
-    """blocks of `n_batches` updates per cycle (gcqs.py's flag; its GPU form repeats blocks)"""
+    """blocks of `n_batches` updates per cycle (gcqs.py's flag; the paper's GPU runs: 13)"""
     batch_size: int = 1024
-    """minibatch size of one update (Table 1: 256 per worker with 16 workers; the single-process
-    code the paper builds on uses 1024). Under torchrun, per worker: each samples its own buffer and
-    the summed gradient covers WORLD_SIZE x batch_size samples"""
+    """minibatch size of one update (Table 1: 256 per worker with 16 workers; its base code: 1024)"""
     buffer_size: int = 1_000_000
-    """replay buffer size in transitions (Table 1), stored as buffer_size // T whole episodes:
-    160 MiB with 29-value observations at any T (2000 episodes of 500 steps or 1000 of 1000),
-    459 MiB with `--contact-forces`"""
+    """replay buffer size in transitions (Table 1), stored as whole episodes: 160 MiB at any T (docs/speed.md)"""
     gamma: float = 0.98
     """discount factor"""
     polyak: float = 0.95
@@ -155,41 +104,27 @@ class Args:
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
-    """the policy action that Eq. (12)'s BC term compares with the buffer action. mean: tanh(mu),
-    the fixed-variance Gaussian log-likelihood Eq. (12) reduces to; sigma is left to Q and the KL.
-    sample: tanh(u), u ~ pi, as the public code; its squared error carries sigma^2 and drives sigma
-    to 0 (log-std -3.6 after 19 FetchPush epochs), so Eq. (15)'s KL, ~ dmu^2 / sigma^2, outweighs
-    Q about 10:1 and holds the policy at g to the prior. FetchPush-v4, one block, seed 1: with
-    sample success stayed at the zero-action level for 20 epochs; with mean it passed 0.45 after
-    9,000 episodes (README, "Results")"""
+    """the action Eq. (12)'s BC term compares with the buffer's: tanh(mu), or a sample as the public
+    code (which drives sigma to 0; docs/results-fetchpush.md)"""
     n_subgoals: int = 64
-    """K, subgoals per sample in the prior of Eq. (14), drawn uniformly with replacement from the
-    episode's T+1 achieved goals (at most B*K prior rows per update, whatever T). One update at
-    batch 1024, one thread, U-maze episodes, bf16 prior (median ms, both cores busy with other
-    runs): no prior 73; K=1 80, 8 90, 16 103, 32 120, 51 138, 64 144, 128 210, 256 305; K=64 at
-    T=200 / 500 / 1000: 142 / 144 / 147. The cost grows evenly, about 0.9 ms per subgoal, with no
-    knee; 64 gives each sample at least the T+1 = 51 subgoals the paper's Fetch runs had, at 2x
-    the prior-free update and 1.2x K=32's"""
+    """K, subgoals per sample in Eq. (14)'s prior, drawn with replacement: <= B*K rows per update (docs/speed.md)"""
     subgoals: Literal["all", "future", "ahead"] = "all"
-    """which of the episode's achieved goals are subgoals in the prior, Eq. (14), for the sample at
-    time t. all: ag[0..T] (the public code); future: ag[t+1..T] (the paper's "longer achieved
-    goals"); ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
+    """the subgoals of Eq. (14) for a sample at time t: all: ag[0..T] (public code); future: ag[t+1..T];
+    ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
     subgoal_merge_tol: float = 1e-6
-    """achieved goals of one episode within this max-abs distance (raw goal units) are one mixture
-    component of the prior, weighted by their count (as gcqs.py); draws of the same step always are"""
+    """achieved goals of one episode within this max-abs distance (raw units) are one component of the
+    prior, weighted by their count (docs/speed.md); draws of the same step always are"""
     prior_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """dtype of the prior's target-actor forward, Eq. (14) (the density itself is float32). auto:
-    bfloat16 where torch reports native support (a CUDA GPU with bf16, or a CPU with AVX512-BF16 /
-    AMX), float32 elsewhere"""
+    """dtype of the prior's target-actor forward, Eq. (14); auto: bfloat16 where the CPU / GPU has it
+    natively, float32 elsewhere (docs/speed.md)"""
     prior_chunk_rows: int = 4096
-    """rows per chunk of the prior's forward (cache-sized chunks, as gcqs.py)"""
+    """rows per chunk of the prior's forward (cache-sized chunks are faster: docs/speed.md)"""
     random_eps: float = 0.3
     """probability of a uniform random action during collection"""
     noise_eps: float = 0.2
     """std of the Gaussian exploration noise (times max action) during collection"""
     env_action_noise: float = 0.0
-    """std of Gaussian noise (times max action) added to every action before the env executes
-    it, in training and test episodes alike; the stored action is the chosen one (D.4)"""
+    """std of Gaussian noise (times max action) on every executed action, training and test (D.4)"""
     n_test_rollouts: int = 10
     """deterministic test episodes from the start cell to the goal cell after each epoch (Table 1)"""
     eval_stochastic: bool = False
@@ -197,24 +132,19 @@ class Args:
     save_model: bool = True
     """save `checkpoint.pt` after every epoch and `best_model.pt` at the best eval success"""
     resume: Optional[str] = None
-    """path of a `checkpoint.pt` to continue from (its settings are kept; `--n-epochs` and
-    `--cuda` come from this command line)"""
+    """path of a `checkpoint.pt` to continue from (its settings are kept; `--n-epochs`, `--cuda` are this command's)"""
     evaluate: Optional[str] = None
     """path of a saved model or checkpoint: run the test episodes with it, log, train nothing"""
     dist_backend: Literal["auto", "gloo", "nccl"] = "auto"
-    """under torchrun, the torch.distributed backend. auto: nccl with `--cuda` where this worker sees
-    a GPU (one per LOCAL_RANK), gloo otherwise; every worker must pick the same"""
+    """under torchrun, the torch.distributed backend; auto: nccl with `--cuda` and a GPU per worker, else gloo"""
     dist_timeout_s: float = 600.0
-    """under torchrun, seconds a worker waits at the rendezvous or a collective before it stops with
-    an error (a dead worker's closed sockets are usually reported at once; rank 0 must save a
-    checkpoint within this time while the others wait)"""
+    """under torchrun, seconds a worker waits at the rendezvous or a collective before it stops"""
     sync_check_every: int = 100
-    """under torchrun, every this many updates check that all workers hold identical parameters and
-    stop if not (as baselines' MpiAdam checks every 100 steps); 0: only before each checkpoint"""
+    """under torchrun, check every this many updates that all workers hold identical parameters (0: at saves only)"""
 
 
 # ---------------------------------------------------------------------------------------------
-# Mazes (1 wall, 0 free, "r" the test start, "g" the test goal)
+# Mazes (1 wall, 0 free, "r" the test start, "g" the test goal) and the environment
 R, G = "r", "g"
 BENCHMARK_MAZES = {
     "U": [[1, 1, 1, 1, 1],
@@ -372,6 +302,7 @@ def sparse_reward(achieved_goal, desired_goal, radius):
 
 # ---------------------------------------------------------------------------------------------
 # Normaliser (running mean / std, as Plappert et al. 2018)
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 class Normalizer:
     def __init__(self, size, eps=1e-2, clip_range=5.0, clip_obs=200.0):
         self.size, self.eps, self.clip_range, self.clip_obs = size, eps, clip_range, clip_obs
@@ -407,7 +338,8 @@ class Normalizer:
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer of whole episodes, `future` relabelling, subgoals
+# Replay buffer of whole episodes, `future` relabelling
+# Shared by gcqs.py, antmaze_gcqs.py
 class ReplayBuffer:
     """Episodes of T steps: obs[T+1], ag[T+1], g[T], actions[T], in a ring of whole episodes;
     sg_rep[T+1] names each achieved goal's mixture component in the prior (`merge_subgoals`)."""
@@ -445,9 +377,13 @@ class ReplayBuffer:
     def load_state_dict(self, state):
         self.ptr, self.size = state["ptr"], state["size"]
         for key, value in self.data.items():
+            if key == "sg_rep" and key not in state["data"]:  # a checkpoint from before sg_rep
+                value[: self.size] = merge_subgoals(state["data"]["ag"].numpy(), self.merge_tol)
+                continue
             value[: self.size] = state["data"][key].numpy()
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
     """Sample transitions (episode, t ~ U{0..T-1}); with probability `relabel_ratio` replace the
     goal by ag[t + offset], offset ~ U{1..T-t} (Algorithm 1, line 8). Rewards from the env's
@@ -460,20 +396,15 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
     desired_goal = episodes["g"][ep, t]
     goal = np.where(relabel[:, None], episodes["ag"][ep, t + future_offset], desired_goal)
     ag_next = episodes["ag"][ep, t + 1]
-    return {
-        "obs": episodes["obs"][ep, t],
-        "obs_next": episodes["obs"][ep, t + 1],
-        "action": episodes["actions"][ep, t],
-        "goal": goal,
-        "desired_goal": desired_goal,
-        "ag_next": ag_next,
-        "reward": compute_reward(ag_next, goal, {}).astype(np.float32),
-        "ep": ep,
-        "t": t,
-        "offset": np.where(relabel, future_offset, 0),
-    }
+    return {"obs": episodes["obs"][ep, t], "obs_next": episodes["obs"][ep, t + 1], "action": episodes["actions"][ep, t],
+            "goal": goal, "desired_goal": desired_goal, "ag_next": ag_next,
+            "reward": compute_reward(ag_next, goal, {}).astype(np.float32), "ep": ep, "t": t,
+            "offset": np.where(relabel, future_offset, 0)}
 
 
+# ---------------------------------------------------------------------------------------------
+# Subgoals of the prior, Eq. (14)
+# Shared by gcqs.py, antmaze_gcqs.py
 def merge_subgoals(ag, tol):
     """Mixture components of Eq. (14) with equal subgoals are the same Gaussian, so achieved goals
     of one episode that agree within `tol` (max-abs, raw scale) become one component. Each ag[t]
@@ -507,6 +438,21 @@ def allowed_subgoals(data, sample, mode, compute_reward):
     return allowed
 
 
+def distinct_subgoals(names):
+    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
+    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
+    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
+    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
+    (R,) log(c_j / K_i). A sample without subgoals has no row."""
+    B, K = names.shape
+    drawn = names >= 0
+    n = int(names.max()) + 1 if drawn.any() else 1
+    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
+    row_sample, row_t = np.divmod(key, n)
+    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
+
+
+# This file's own
 def sample_subgoals(data, sample, mode, K, compute_reward, rng):
     """Eq. (14)'s subgoals for each sample: K draws, uniform with replacement, from the achieved
     goals that `--subgoals` allows; (1/K) sum_k N(u; mu(s, sg_k)) is an unbiased estimate of the
@@ -528,22 +474,35 @@ def sample_subgoals(data, sample, mode, K, compute_reward, rng):
     return np.where(n_allowed[:, None] > 0, flat - n * np.arange(B)[:, None], -1)
 
 
-def distinct_subgoals(names):
-    """Merge each sample's K_i subgoals into distinct components with counts: (1/K_i) sum_k N_k
-    equals sum_j (c_j / K_i) N_j. names: (B, K) `merge_subgoals` names of the drawn subgoals, -1
-    for no subgoal (K_i counts the others). Returns ragged rows, each sample's together in order
-    of name: row_sample (R,), row_t (R,) the component's time index in the episode, row_log_weight
-    (R,) log(c_j / K_i). A sample without subgoals has no row."""
-    B, K = names.shape
-    drawn = names >= 0
-    n = int(names.max()) + 1 if drawn.any() else 1
-    key, count = np.unique((np.arange(B)[:, None] * n + names)[drawn], return_counts=True)
-    row_sample, row_t = np.divmod(key, n)
-    return row_sample, row_t, np.log(count / drawn.sum(1)[row_sample]).astype(np.float32)
+def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
+    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
+    and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged).
+    Under `--subgoals all` / `future` nothing here is (B, T) sized: rows per update are at most B*K."""
+    sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
+    times = sample_subgoals(data, sample, args.subgoals, args.n_subgoals, compute_reward, rng)  # (B, K)
+    names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
+    row_sample, row_t, row_log_weight = distinct_subgoals(names)
+    batch = {
+        "obs": obs_norm.normalize(sample["obs"]),
+        "obs_next": obs_norm.normalize(sample["obs_next"]),
+        "goal": goal_norm.normalize(sample["goal"]),
+        "desired_goal": goal_norm.normalize(sample["desired_goal"]),
+        "action": sample["action"],
+        "reward": sample["reward"],
+    }
+    batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
+    subgoals = {
+        "row_sample": torch.as_tensor(row_sample, device=device),
+        "subgoal": torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]), device=device),
+        "log_weight": torch.as_tensor(row_log_weight, device=device),
+        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
+    }
+    return batch, subgoals, sample
 
 
 # ---------------------------------------------------------------------------------------------
-# Networks
+# Networks and the prior
+# Shared by gcqs.py, antmaze_gcqs.py
 LOG_STD_MIN, LOG_STD_MAX = -20, 2
 
 
@@ -655,6 +614,7 @@ def resolve_prior_dtype(name, device):
     return torch.bfloat16 if native else torch.float32
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def soft_update(target, online, polyak):
     with torch.no_grad():
         for p_target, p in zip(target.parameters(), online.parameters()):
@@ -663,6 +623,7 @@ def soft_update(target, online, polyak):
 
 # ---------------------------------------------------------------------------------------------
 # One update, Algorithm 1 lines 9-13
+# Shared by gcqs.py, antmaze_gcqs.py
 def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_optimizer, critic_optimizer, args,
            prior_dtype=torch.float32):
     """batch: normalised tensors obs, obs_next, goal (relabelled g'), desired_goal (g), action, reward;
@@ -708,47 +669,17 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
     optimizer_step(actor_optimizer, kl_loss, actor)
     critic.requires_grad_(True)
 
-    return {
-        "critic_loss": critic_loss.detach(),
-        "q_bc_loss": q_bc_loss.detach(),
-        "kl_loss": kl_loss.detach(),
-        "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
-        "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
-        "mean_q": q.mean().detach(),
-        # the policy at the desired goal g, before this step: its spread and how far it moves
-        "log_std": log_std.mean().detach(),
-        "abs_action": torch.tanh(mu).abs().mean().detach(),
-    }
-
-
-def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
-    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
-    and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged).
-    Under `--subgoals all` / `future` nothing here is (B, T) sized: rows per update are at most B*K."""
-    sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
-    times = sample_subgoals(data, sample, args.subgoals, args.n_subgoals, compute_reward, rng)  # (B, K)
-    names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
-    row_sample, row_t, row_log_weight = distinct_subgoals(names)
-    batch = {
-        "obs": obs_norm.normalize(sample["obs"]),
-        "obs_next": obs_norm.normalize(sample["obs_next"]),
-        "goal": goal_norm.normalize(sample["goal"]),
-        "desired_goal": goal_norm.normalize(sample["desired_goal"]),
-        "action": sample["action"],
-        "reward": sample["reward"],
-    }
-    batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
-    subgoals = {
-        "row_sample": torch.as_tensor(row_sample, device=device),
-        "subgoal": torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]), device=device),
-        "log_weight": torch.as_tensor(row_log_weight, device=device),
-        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
-    }
-    return batch, subgoals, sample
+    return {"critic_loss": critic_loss.detach(), "q_bc_loss": q_bc_loss.detach(), "kl_loss": kl_loss.detach(),
+            "kl": kl[has_prior].mean().detach() if has_prior.any() else kl.sum().detach(),  # where a KL term is
+            "kl_fraction": has_prior.float().mean(),  # of step-2 samples that have a KL term
+            "mean_q": q.mean().detach(),
+            # the policy at the desired goal g, before this step: its spread and how far it moves
+            "log_std": log_std.mean().detach(), "abs_action": torch.tanh(mu).abs().mean().detach()}
 
 
 # ---------------------------------------------------------------------------------------------
 # Rollouts
+# Shared by gcqs.py, antmaze_gcqs.py
 def policy_action(actor, obs_norm, goal_norm, obs, goal, device, deterministic):
     """One forward pass over all envs: tanh(mu) or tanh(u), u ~ N(mu, sigma), in [-1, 1]."""
     x = np.concatenate([obs_norm.normalize(obs), goal_norm.normalize(goal)], -1)
@@ -758,6 +689,16 @@ def policy_action(actor, obs_norm, goal_norm, obs, goal, device, deterministic):
     return torch.tanh(u).cpu().numpy()
 
 
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
+def explore_action(a, noise_eps, random_eps, rng):
+    """Gaussian noise (std noise_eps, clipped to [-1, 1]), then with probability random_eps per env
+    a uniform random action instead."""
+    a = np.clip(a + noise_eps * rng.standard_normal(a.shape), -1.0, 1.0)
+    random_action = rng.random(len(a)) < random_eps
+    return np.where(random_action[:, None], rng.uniform(-1.0, 1.0, a.shape), a).astype(np.float32)
+
+
+# This file's own
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, options=None, frames=None):
     """Run one T-step episode in each env (Algorithm 1, lines 4-5: reset samples g ~ p(g), or
     starts and aims where `options` say). Returns the episodes and, per episode: success (within
@@ -772,9 +713,7 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, opt
         a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device,
                           deterministic=not explore and not args.eval_stochastic)
         if explore:
-            a = np.clip(a + args.noise_eps * rng.standard_normal(a.shape), -1.0, 1.0)
-            random_action = rng.random(n) < args.random_eps
-            a = np.where(random_action[:, None], rng.uniform(-1.0, 1.0, a.shape), a).astype(np.float32)
+            a = explore_action(a, args.noise_eps, args.random_eps, rng)
         executed = a
         if args.env_action_noise > 0:  # D.4: noisy actuators
             executed = np.clip(a + args.env_action_noise * rng.standard_normal(a.shape), -1.0, 1.0)
@@ -785,12 +724,8 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, opt
         closest = np.minimum(closest, distance)
         first_success[(first_success < 0) & (distance <= args.success_radius)] = t + 1
         obs.append(ob["observation"]), ag.append(ob["achieved_goal"]), actions.append(a)
-    episodes = {
-        "obs": np.stack(obs, 1).astype(np.float32),
-        "ag": np.stack(ag, 1).astype(np.float32),
-        "g": np.stack(g, 1).astype(np.float32),
-        "actions": np.stack(actions, 1).astype(np.float32),
-    }
+    episodes = {"obs": np.stack(obs, 1).astype(np.float32), "ag": np.stack(ag, 1).astype(np.float32),
+                "g": np.stack(g, 1).astype(np.float32), "actions": np.stack(actions, 1).astype(np.float32)}
     stats = {"success": (first_success > 0).astype(np.float64), "first_success": first_success,
              "final_distance": distance, "min_distance": closest}
     return episodes, stats
@@ -813,39 +748,394 @@ def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, fram
 
 
 # ---------------------------------------------------------------------------------------------
-# Input checks, checkpoints
-def fail(message):
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
+# Training, Algorithm 1
+def main(args):
+    args, ckpt, rank, world_size, run_name, run_dir = prepare(args)  # input checks, --resume, torchrun
+    seed = rank_seed(args.seed, rank)  # each worker explores on its own
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    rng = np.random.default_rng(seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
+
+    def compute_reward(achieved_goal, desired_goal, info):  # the Fetch tasks' -1 / 0 at --success-radius
+        return sparse_reward(achieved_goal, desired_goal, args.success_radius)
+
+    T = args.max_episode_steps or EPISODE_STEPS[args.maze]
+    eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
+                             args.capture_video, rank)
+    space = eval_envs.single_observation_space
+    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
+    act_dim = eval_envs.single_action_space.shape[0]
+
+    # Algorithm 1, lines 1-2: replay buffer, policy and value networks with their targets
+    actor = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    critic = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    obs_norm, goal_norm = Normalizer(obs_dim), Normalizer(goal_dim)
+    if args.evaluate is not None:
+        return evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device)
+    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank)
+    actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
+    broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.load_state_dict(critic.state_dict())
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
+    buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
+
+    saved = {"actor": actor, "critic": critic, "actor_target": actor_target, "critic_target": critic_target,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer, "obs_norm": obs_norm,
+             "goal_norm": goal_norm}  # in a checkpoint, rank 0's for all workers; `own`: each worker's
+    run = SimpleNamespace(args=args, run_name=run_name, run_dir=run_dir, rank=rank, world_size=world_size, rng=rng,
+                          device=device, envs=envs, eval_envs=eval_envs, saved=saved, own={"buffer": buffer})
+    state = restore(run, ckpt)
+    writer = open_logs(run, state)
+    print(f"{SCRIPT} on AntMaze_{args.maze}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, "
+          f"K={args.n_subgoals}, buffer {buffer.capacity} episodes ({buffer.nbytes / 2**20:.0f} MiB), device {device}, "
+          f"prior {str(prior_dtype).replace('torch.', '')}, output {run_dir}")
+    for epoch in range(state.epoch, args.n_epochs):  # Algorithm 1, line 3
+        log = EpochLog(T, state)
+        for cycle in range(args.n_cycles):
+            # Algorithm 1, lines 4-5: a random goal from a random start, collect with pi, store
+            t0 = time.time()
+            episodes, stats = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
+            buffer.store(episodes)
+            log.add_episodes(buffer, stats)
+            state.episodes += args.num_envs * world_size  # every worker collected as many
+            state.env_steps += args.num_envs * T * world_size
+            # normalisers from a relabelled sample of the new episodes
+            sample = relabel_future(episodes, args.num_envs * T, args.relabel_ratio, compute_reward, rng)
+            obs_norm.update(sample["obs"])
+            goal_norm.update(sample["goal"])
+            log.rollout_s += time.time() - t0
+
+            # Algorithm 1, line 6
+            t0 = time.time()
+            for block in range(args.n_update_blocks):
+                for _ in range(args.n_batches):
+                    # Algorithm 1, lines 7-8: a minibatch relabelled with future achieved goals, and
+                    # Eq. (14)'s K subgoals per sample (`--subgoals`), repeated ones merged
+                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
+                                                         goal_norm, rng, device)
+                    # Algorithm 1, lines 9-13
+                    losses = update(batch, subgoals, actor, actor_target, critic, critic_target,
+                                    actor_optimizer, critic_optimizer, args, prior_dtype)
+                    log.add_update(losses, subgoals, sample)
+                    sync_check(run, state.updates + log.n_updates)
+                # Algorithm 1, line 14: soft update of the target networks
+                soft_update(actor_target, actor, args.polyak)
+                soft_update(critic_target, critic, args.polyak)
+            log.update_s += time.time() - t0
+            report_cycle(run, state, log, epoch, cycle)
+        state.updates += log.n_updates
+
+        # test episodes from the start cell to the goal cell, then the epoch's log and checkpoint
+        result, lengths, eval_s = run_evaluation(run, epoch, T, actor, obs_norm, goal_norm)
+        state.epoch = epoch + 1
+        log_epoch(run, writer, state, log, result, lengths, eval_s)
+        save_checkpoint(run, state, result["success_rate"])
+    finish(run, writer)
+
+
+# =============================================================================================
+# Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
+# =============================================================================================
+PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "final_distance", "min_distance",
+                    "train_success_rate", "train_min_distance", "critic_loss", "q_bc_loss", "kl_loss", "kl",
+                    "kl_fraction", "mean_q", "log_std", "abs_action", "distinct_subgoals", "prior_rows", "wall_s",
+                    "rollout_s", "update_s", "eval_s"]
+
+
+class EpochLog:
+    """What an epoch's row averages: losses, subgoal and relabel statistics, training success and
+    closest distance, time per phase."""
+
+    def __init__(self, T, state):
+        self.T, self.losses, self.n_updates, self.train_successes, self.train_closest = T, {}, 0, [], []
+        self.distinct, self.prior_rows, self.offset_counts = 0, 0, np.zeros(T + 1, np.int64)
+        self.rollout_s = self.update_s = 0.0
+        self.start_step, self.start_time = state.env_steps, time.time()
+
+    def add_episodes(self, buffer, stats):
+        stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, len(stats["success"]) + 1)) % buffer.capacity]
+        self.distinct += int((stored == np.arange(self.T + 1)).sum())  # components of the new episodes
+        self.train_successes.extend(stats["success"])
+        self.train_closest.extend(stats["min_distance"])
+
+    def add_update(self, losses, subgoals, sample):
+        for key, value in losses.items():
+            self.losses[key] = self.losses.get(key, 0.0) + value
+        self.n_updates += 1
+        self.prior_rows += len(subgoals["row_sample"])
+        self.offset_counts += np.bincount(sample["offset"], minlength=self.T + 1)
+
+
+def log_epoch(run, writer, state, log, result, lengths, eval_s):
+    """The epoch's row of progress.csv, its TensorBoard scalars and histograms, a line on the console."""
+    args, step, T = run.args, state.epoch, log.T
+    means = {key: float(value) / log.n_updates for key, value in log.losses.items()}
+    row = {"epoch": step, "episodes": state.episodes, "env_steps": state.env_steps, "updates": state.updates,
+           **result, "train_success_rate": mean_over_ranks(float(np.mean(log.train_successes))),
+           "train_min_distance": mean_over_ranks(float(np.mean(log.train_closest))), **means,
+           "distinct_subgoals": round(log.distinct / (args.n_cycles * args.num_envs), 3),
+           "prior_rows": round(log.prior_rows / log.n_updates, 1), "wall_s": round(time.time() - run.start_time, 2),
+           "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
+    state.rows.append(row)
+    scalars = {**{f"eval/{key}": result[key] for key in ("success_rate", "final_distance", "min_distance")},
+               "train/success_rate": row["train_success_rate"], "train/min_distance": row["train_min_distance"],
+               **{f"losses/{key}": means[key] for key in ("critic_loss", "q_bc_loss", "kl_loss")},
+               "losses/kl_estimate": means["kl"], "prior/kl_fraction": means["kl_fraction"],
+               "losses/mean_q": means["mean_q"], "policy/log_std": means["log_std"],
+               "policy/abs_action": means["abs_action"],
+               "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
+               "prior/rows_per_update": row["prior_rows"],
+               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
+               "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
+               "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}
+    for tag, value in scalars.items():
+        writer.add_scalar(tag, value, step)
+    offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
+    if len(offsets):
+        writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
+    if len(lengths):  # Fig. 6: lengths of successful test episodes
+        writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
+    show_progress(f"epoch {step}/{args.n_epochs} | episodes {state.episodes} | env_steps {state.env_steps} | "
+                  f"success_rate {result['success_rate']:.3f} | final distance {result['final_distance']:.2f} | "
+                  f"closest {result['min_distance']:.2f} | wall {row['wall_s']:.0f}s (rollout {log.rollout_s:.0f}s, "
+                  f"update {log.update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
+
+
+def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
+    """Test episodes after an epoch (a GIF of the first with `--capture-video`); each figure averaged over all
+    workers."""
+    t0, frames = time.time(), [] if run.args.capture_video else None
+    result, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng, run.device,
+                                      frames)
+    result = {key: mean_over_ranks(value) for key, value in result.items()}
+    if frames:
+        imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=50, loop=0)
+    return result, lengths, time.time() - t0
+
+
+def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device):
+    """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
+    for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
+        module.load_state_dict(ckpt[name])
+    writer, frames, step = SummaryWriter(run_dir), [] if args.capture_video else None, ckpt.get("epoch", 0)
+    result, _ = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+    for key, value in result.items():
+        writer.add_scalar(f"eval/{key}", value, step)
+    with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
+        f.write("model,maze,T,n_test_rollouts,env_action_noise,success_rate,final_distance,min_distance\n"
+                f"{args.evaluate},{args.maze},{T},{args.n_test_rollouts},{args.env_action_noise},"
+                f"{result['success_rate']},{result['final_distance']},{result['min_distance']}\n")
+    if frames:
+        imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=50, loop=0)
+    print(f"evaluate {args.evaluate}: success_rate {result['success_rate']:.3f}, final distance "
+          f"{result['final_distance']:.2f}, closest {result['min_distance']:.2f} over {args.n_test_rollouts} "
+          f"test episodes on AntMaze_{args.maze} (written to {run_dir})")
+    writer.close()
+    eval_envs.close()
+
+
+def prepare(args):
+    """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the
+    saved maze, T, observation, radius and width), join torchrun's group, name the run and make its folder."""
+    args.maze = resolve_maze(args.maze)
+    validate_args(args)
+    if args.resume is not None and args.evaluate is not None:
+        fail("--resume and --evaluate exclude each other: give one.")
+    rank, world_size = init_distributed(args)  # (0, 1) in a plain run
+    ckpt = None
+    if args.resume is not None:
+        ckpt = load_checkpoint(args.resume, "--resume")
+        args = resumed_args(args, ckpt, world_size)
+    elif args.evaluate is not None:
+        ckpt = load_checkpoint(args.evaluate, "--evaluate")
+        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "hidden_dim"):
+            setattr(args, key, ckpt["args"][key])
+    check_buffer_size(args, args.max_episode_steps or EPISODE_STEPS[args.maze])  # before the run's folder
+    env_name = f"AntMaze_{args.maze}"
+    return (args, ckpt, rank, world_size, *make_run_dir(args, ckpt, rank, env_name))
 
 
 def validate_args(args):
     """Reject bad settings before any work: every message says what is wrong and what is right."""
     if args.maze not in MAZES:
         fail(f"--maze {args.maze!r} is not a known maze. Valid mazes: {', '.join(MAZES)}.")
-    for name in ("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size",
-                 "buffer_size", "hidden_dim", "n_test_rollouts", "prior_chunk_rows", "n_subgoals"):
-        value = getattr(args, name)
-        if value <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {value}.")
-    if args.max_episode_steps is not None and args.max_episode_steps <= 0:
-        fail(f"--max-episode-steps must be a positive integer, got {args.max_episode_steps}.")
-    for name in ("relabel_ratio", "random_eps", "polyak"):
-        value = getattr(args, name)
-        if not 0.0 <= value <= 1.0:
-            fail(f"--{name.replace('_', '-')} is a probability/fraction and must be in [0, 1], got {value}.")
-    if not 0.0 <= args.gamma < 1.0:
-        fail(f"--gamma must be in [0, 1), got {args.gamma}.")
-    for name in ("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"):
-        value = getattr(args, name)
-        if not value >= 0.0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {value}.")
-    for name in ("actor_lr", "critic_lr", "dist_timeout_s", "success_radius"):
-        value = getattr(args, name)
-        if not value > 0.0:
-            fail(f"--{name.replace('_', '-')} must be > 0, got {value}.")
-    if args.sync_check_every < 0:
-        fail(f"--sync-check-every must be >= 0 (0: only before each checkpoint), got {args.sync_check_every}.")
+    checks = [(("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size", "buffer_size",
+                "hidden_dim", "n_test_rollouts", "prior_chunk_rows", "n_subgoals"), lambda v: v > 0,
+               "must be a positive integer"),
+              (("max_episode_steps",), lambda v: v is None or v > 0, "must be a positive integer"),
+              (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
+               "is a probability/fraction and must be in [0, 1]"),
+              (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
+              (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,
+               "must be >= 0"),
+              (("actor_lr", "critic_lr", "dist_timeout_s", "success_radius"), lambda v: v > 0.0, "must be > 0"),
+              (("sync_check_every",), lambda v: v >= 0, "must be >= 0 (0: only before each checkpoint)")]
+    for names, ok, rule in checks:
+        for name in names:
+            if not ok(getattr(args, name)):
+                fail(f"--{name.replace('_', '-')} {rule}, got {getattr(args, name)}.")
+
+
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
+def fail(message):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_buffer_size(args, T):
+    if args.evaluate is None and args.buffer_size < T * args.num_envs:
+        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
+
+
+def resumed_args(args, ckpt, world_size):
+    """`--resume`: the checkpoint's settings but this command's --n-epochs, --cuda, --capture-video, torchrun flags."""
+    keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video, "resume": args.resume,
+            "evaluate": None, "dist_backend": args.dist_backend, "dist_timeout_s": args.dist_timeout_s}
+    args = type(args)(**{**ckpt["args"], **keep})
+    validate_args(args)
+    if (saved := ckpt.get("world_size", 1)) != world_size:
+        how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
+        fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
+             f"state; this run has {world_size}. Resume it with {how}.")
+    if args.n_epochs <= ckpt["epoch"]:
+        fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
+    return args
+
+
+def make_run_dir(args, ckpt, rank, env_name):
+    """runs/{env}__{exp_name}__{seed}__{time}, or a resumed run's own folder (only rank 0 writes);
+    from here on Ctrl-C ends the run with one line."""
+    if args.resume is not None:
+        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
+    else:
+        tag = "eval" if args.evaluate is not None else args.exp_name
+        run_name = broadcast_object(f"{env_name}__{tag}__{args.seed}__{int(time.time())}")
+        run_dir = os.path.join("runs", run_name)
+    if rank == 0:
+        os.makedirs(run_dir, exist_ok=True)
+    args.capture_video = args.capture_video and rank == 0
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
+        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+    stop_on_ctrl_c(args, run_dir, rank)
+    return run_name, run_dir
+
+
+def stop_on_ctrl_c(args, run_dir, rank):
+    def stop(signum, frame):  # one line, not a traceback from inside MuJoCo
+        path = os.path.join(run_dir, "checkpoint.pt")
+        how = (f"the last checkpoint is {path}; continue with: python {SCRIPT}.py --resume {path} --n-epochs "
+               f"{args.n_epochs}") if os.path.exists(path) else "no checkpoint yet (one is written after each epoch)"
+        if rank == 0:
+            print(f"\nstopped by Ctrl-C: {how}", file=sys.stderr, flush=True)
+        raise SystemExit(130)
+
+    signal.signal(signal.SIGINT, stop)
+
+
+def optimizer_step(optimizer, loss, module):
+    """zero_grad, backward, the gradients summed over torchrun workers (nothing in a plain run), step."""
+    optimizer.zero_grad()
+    loss.backward()
+    all_reduce_grads(module)
+    optimizer.step()
+
+
+def restore(run, ckpt):
+    """The run's counters: zero, or after `--resume` the checkpoint's, with its networks, this worker's
+    own buffers and its RNG states."""
+    state = SimpleNamespace(epoch=0, episodes=0, env_steps=0, updates=0, best_success=-1.0, wall_s=0.0, rows=[])
+    if ckpt is not None:
+        for name, module in run.saved.items():
+            module.load_state_dict(ckpt[name])
+        own = ckpt if run.rank == 0 else ckpt["ranks"][run.rank - 1]  # this worker's buffer and RNG states
+        for name, part in run.own.items():
+            part.load_state_dict(own[name])
+        random.setstate(own["python_rng"])
+        run.rng.bit_generator.state = own["numpy_rng"]
+        torch.set_rng_state(own["torch_rng"])
+        if own.get("cuda_rng") and run.device.type == "cuda":
+            torch.cuda.set_rng_state_all(own["cuda_rng"])
+        set_env_rng_states(run.envs, own["env_rng"])
+        set_env_rng_states(run.eval_envs, own["eval_env_rng"])
+        state = SimpleNamespace(**{key: ckpt[key] for key in ("epoch", "episodes", "env_steps", "updates",
+                                                              "best_success", "wall_s")}, rows=ckpt["progress"])
+        print(f"resuming {run.run_name} after epoch {state.epoch} (settings from the checkpoint)")
+    run.start_time, run.first_epoch = time.time() - state.wall_s, state.epoch
+    return state
+
+
+def open_logs(run, state):
+    """Rank 0's TensorBoard writer (events past a resumed checkpoint purged), the settings as a text
+    table, and progress.csv as far as the checkpoint."""
+    if run.rank != 0:
+        return SilentWriter()
+    writer = SummaryWriter(run.run_dir, purge_step=state.epoch if run.args.resume is not None else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % (
+        "\n".join([f"|{key}|{value}|" for key, value in vars(run.args).items()])))
+    write_progress(os.path.join(run.run_dir, "progress.csv"), state.rows)
+    return writer
+
+
+def save_checkpoint(run, state, success_rate):
+    """After an epoch: best_model.pt (actor, normalisers) at a new best test success, checkpoint.pt with all
+    a resume needs (every worker's own part too), then progress.csv; rank 0 writes, each file atomically."""
+    if run.args.save_model:
+        check_in_sync([m for m in run.saved.values() if isinstance(m, nn.Module)], f"before saving epoch {state.epoch}")
+        own = {**{name: part.state_dict() for name, part in run.own.items()}, "python_rng": random.getstate(),
+               "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+               "cuda_rng": torch.cuda.get_rng_state_all() if run.device.type == "cuda" else [],
+               "env_rng": env_rng_states(run.envs), "eval_env_rng": env_rng_states(run.eval_envs)}
+        others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
+    if run.args.save_model and run.rank == 0:
+        model = {"script": SCRIPT, "args": asdict(run.args), "run_name": run.run_name, "epoch": state.epoch,
+                 **{name: run.saved[name].state_dict() for name in ("actor", "obs_norm", "goal_norm")},
+                 "success_rate": success_rate}
+        if success_rate > state.best_success:
+            state.best_success = success_rate
+            save_atomic(model, os.path.join(run.run_dir, "best_model.pt"))
+        save_atomic({**model, **{name: module.state_dict() for name, module in run.saved.items()}, **own,
+                     "world_size": run.world_size, "ranks": others, "episodes": state.episodes,
+                     "env_steps": state.env_steps, "updates": state.updates, "best_success": state.best_success,
+                     "wall_s": time.time() - run.start_time, "progress": state.rows},
+                    os.path.join(run.run_dir, "checkpoint.pt"))
+    if run.rank == 0:
+        write_progress(os.path.join(run.run_dir, "progress.csv"), state.rows)
+
+
+def report_cycle(run, state, log, epoch, cycle):
+    """After each cycle: stop on a non-finite loss, the time estimate after the first, a progress line."""
+    args = run.args
+    for key, value in log.losses.items():
+        if not torch.isfinite(value):
+            fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
+                 f"checkpoint is {os.path.join(run.run_dir, 'checkpoint.pt')}.")
+    if cycle == 0 and epoch == run.first_epoch:
+        show_progress(time_estimate(log.rollout_s, log.update_s, log.n_updates, args, args.n_epochs - epoch), True)
+    if sys.stdout.isatty() or (cycle + 1) % max(1, args.n_cycles // 5) == 0:
+        sps = int((state.env_steps - log.start_step) / (time.time() - log.start_time))
+        show_progress(f"epoch {epoch + 1}/{args.n_epochs} cycle {cycle + 1}/{args.n_cycles} "
+                      f"episodes {state.episodes} SPS {sps}")
+
+
+def sync_check(run, n_updates):  # under torchrun, every --sync-check-every updates
+    if run.args.sync_check_every and n_updates % run.args.sync_check_every == 0:
+        check_in_sync([m for m in run.saved.values() if isinstance(m, nn.Module)], f"after update {n_updates}")
+
+
+def finish(run, writer):
+    run.envs.close()
+    run.eval_envs.close()
+    writer.close()
+    if distributed():
+        dist.destroy_process_group()
 
 
 def load_checkpoint(path, flag):
@@ -866,35 +1156,25 @@ def load_checkpoint(path, flag):
 
 def save_atomic(obj, path):
     """Write to a temporary file in the same folder, then rename: a kill never leaves half a file."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
+    with open(f"{path}.tmp", "wb") as f:
         torch.save(obj, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "final_distance", "min_distance",
-                    "train_success_rate", "train_min_distance", "critic_loss", "q_bc_loss", "kl_loss", "kl",
-                    "kl_fraction", "mean_q", "log_std", "abs_action", "distinct_subgoals", "prior_rows", "wall_s", "rollout_s",
-                    "update_s", "eval_s"]
+    os.replace(f"{path}.tmp", path)
 
 
 def write_progress(path, rows):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
+    with open(f"{path}.tmp", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=PROGRESS_COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
+    os.replace(f"{path}.tmp", path)
 
 
 def time_estimate(rollout_s, update_s, n_updates, args, epochs_left):
-    """What one epoch and the rest of the run take at the speed of the first cycle; test episodes
-    are costed as rollouts of the same length."""
-    def words(seconds):
-        return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min" if seconds < 7200 else \
-            f"{seconds / 3600:.1f} h"
+    """One epoch and the rest of the run at the first cycle's speed (test episodes costed as rollouts)."""
+    def words(s):
+        return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
     epoch_s = args.n_cycles * (rollout_s + update_s) + rollout_s / args.num_envs * args.n_test_rollouts
     return (f"first cycle: {args.num_envs} episodes in {rollout_s:.1f} s, {n_updates} updates in {update_s:.1f} s; "
@@ -902,72 +1182,63 @@ def time_estimate(rollout_s, update_s, n_updates, args, epochs_left):
             f"{words(epoch_s * epochs_left)}")
 
 
-def show_progress(text, final=False):
-    """In place on a terminal, plain lines otherwise."""
+def show_progress(text, final=False):  # in place on a terminal, plain lines otherwise
     if sys.stdout.isatty():
         print(f"\r\033[K{text}", end="\n" if final else "", flush=True)
     else:
         print(text, flush=True)
 
 
-# ---------------------------------------------------------------------------------------------
-# Many workers under torchrun: the baselines' MPI scheme (one env set, buffer and exploration per
-# worker; parameters broadcast once, gradients summed, normaliser sums summed) on torch.distributed
+# Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
+# Many workers under torchrun (docs/torchrun.md): one env set, buffer and exploration per worker;
+# rank 0's parameters broadcast once, gradients and normaliser sums summed. A plain run starts no group.
 def init_distributed(args):
-    """Join torchrun's process group when it set RANK, WORLD_SIZE and LOCAL_RANK and return
-    (rank, world_size); a plain run starts no group and returns (0, 1). Ranks other than 0 print
-    nothing to stdout (their errors still go to stderr)."""
+    """(rank, world_size), joining torchrun's group where it set RANK, WORLD_SIZE, LOCAL_RANK; (0, 1) in a plain run."""
     names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
-    found = [name in os.environ for name in names]
-    if not any(found):
+    if not any(name in os.environ for name in names):
         return 0, 1
-    if not all(found):
+    if not all(name in os.environ for name in names):
         fail(f"only some of torchrun's {', '.join(names)} are set: start the script with torchrun or plain python.")
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
+    gpus = torch.cuda.device_count()
     backend = args.dist_backend
     if backend == "auto":
-        backend = "nccl" if args.cuda and torch.cuda.device_count() > local_rank else "gloo"
+        backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
     if backend == "nccl":
-        if torch.cuda.device_count() <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {torch.cuda.device_count()} "
-                 f"GPU(s); nccl needs one per worker (use --dist-backend gloo).")
+        if gpus <= local_rank:
+            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
         dist.init_process_group(backend, timeout=timedelta(seconds=args.dist_timeout_s))
     except Exception as e:
         fail(f"rank {rank}: the rendezvous of {world_size} workers failed within --dist-timeout-s "
-             f"{args.dist_timeout_s:g} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}).")
+             f"{args.dist_timeout_s:g} ({type(e).__name__}: {(str(e) or ' ').splitlines()[0]}).")
 
-    def lost_worker(kind, error, trace):
-        # a peer that died shows as a DistError, or from gloo as a RuntimeError naming its transport
-        if not (isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error))):
-            return sys.__excepthook__(kind, error, trace)
-        print(f"error: rank {rank}: lost contact with the other workers ({type(error).__name__}: "
-              f"{str(error).splitlines()[0] if str(error) else ''}); stopping. The last checkpoint.pt is intact.",
-              file=sys.stderr)
+    def stop(why):  # checkpoints are written to a temporary file and renamed: none is left half-written
+        print(f"error: rank {rank}: {why}; stopping. The last checkpoint.pt is intact.", file=sys.stderr, flush=True)
         os._exit(2)
 
-    def stopped():  # torchrun ends every worker with SIGTERM when one of them fails
+    def lost_worker(kind, error, trace):  # a dead peer shows as a DistError, or from gloo as a RuntimeError
+        if isinstance(error, dist.DistError) or (isinstance(error, RuntimeError) and "gloo" in str(error)):
+            stop(f"lost contact with the other workers ({kind.__name__}: {(str(error) or ' ').splitlines()[0]})")
+        sys.__excepthook__(kind, error, trace)
+
+    def stopped():  # torchrun's SIGTERM when another worker ends; a thread, as a blocked collective may not return
         signal.sigwait({signal.SIGTERM})
-        print(f"error: rank {rank}: stopped by torchrun (another worker ended, see torchrun's message); "
-              f"the last checkpoint.pt is intact.", file=sys.stderr, flush=True)
-        os._exit(2)  # checkpoints are written to a temporary file and renamed: none is left half-written
+        stop("stopped by torchrun (another worker ended, see torchrun's message)")
 
     sys.excepthook = lost_worker
-    # A Python signal handler would run only once the main thread leaves a blocking collective (a
-    # dead peer's may not return before torchrun's SIGKILL), so a thread waits for the signal instead
     threading.Thread(target=stopped, daemon=True).start()
     if rank > 0:
-        sys.stdout = open(os.devnull, "w")
+        sys.stdout = open(os.devnull, "w")  # only rank 0 prints (errors still go to stderr)
     return rank, world_size
 
 
-def rank_seed(seed, rank):
-    """This worker's seed of python, numpy and torch, from SeedSequence([seed, 2, rank]) (stream 2,
-    beside the envs' 0 and 1); rank 0 (and a plain run) keeps `seed` itself."""
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
     return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
 
 
@@ -975,79 +1246,45 @@ def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def backend_device():
-    """Where the collectives take tensors: the GPU for nccl, the CPU for gloo."""
-    return torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
-
-
-def broadcast_parameters(*modules):
-    """Rank 0's parameters and buffers on every rank (the same initial networks everywhere)."""
-    if not distributed():
-        return
-    tensors = [t for module in modules for t in [*module.parameters(), *module.buffers()]]
-    flat = torch.cat([t.detach().flatten() for t in tensors]).to(backend_device())
-    dist.broadcast(flat, src=0)
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+    flat = torch.cat([t.detach().flatten() for t in tensors])
+    flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
+    op(flat)
     with torch.no_grad():
         for t, value in zip(tensors, flat.split([t.numel() for t in tensors])):
             t.copy_(value.view_as(t))
 
 
-def optimizer_step(optimizer, loss, module):
-    """zero_grad, backward, the gradients summed over torchrun workers (nothing in a plain run), step."""
-    optimizer.zero_grad()
-    loss.backward()
-    all_reduce_grads(module)
-    optimizer.step()
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    if distributed():
+        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
 
 
-def all_reduce_grads(module):
-    """Sum each gradient over all ranks before the optimiser step, as the baselines' MPI Allreduce
-    (SUM); with Adam a sum and a mean differ only in eps. Nothing in a plain run."""
-    if not distributed():
-        return
-    grads = [p.grad for p in module.parameters() if p.grad is not None]
-    flat = torch.cat([g.flatten() for g in grads]).to(backend_device())
-    dist.all_reduce(flat)
-    for g, value in zip(grads, flat.split([g.numel() for g in grads])):
-        g.copy_(value.view_as(g))
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    if distributed():
+        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
 
 
-def sum_over_ranks(*values):
-    """Elementwise sums of numbers or float64 arrays over all ranks, in one collective; an int stays
-    an int. A plain run returns them unchanged."""
+def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
-    parts = [np.asarray(value, np.float64) for value in values]
-    flat = torch.from_numpy(np.concatenate([part.ravel() for part in parts])).to(backend_device())
-    dist.all_reduce(flat)
-    flat = flat.cpu().numpy()
-    sums, start = [], 0
-    for value, part in zip(values, parts):
-        total = flat[start: start + part.size].reshape(part.shape)
-        sums.append(int(round(float(total))) if isinstance(value, int) else total)
-        start += part.size
-    return tuple(sums)
+    parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
+    flat_collective(parts, dist.all_reduce)
+    return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
 
 
 def mean_over_ranks(value):
-    """The mean of a number over all ranks (each rank's test success, over equal episode counts)."""
-    if not distributed():
-        return value
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size()
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
-def broadcast_object(obj):
-    """Rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)."""
-    if not distributed():
-        return obj
+def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
     box = [obj]
-    dist.broadcast_object_list(box, src=0)
+    if distributed():
+        dist.broadcast_object_list(box, src=0)
     return box[0]
 
 
-def gather_rank_states(state):
-    """Rank 0 gets the list of every other rank's own state (buffer, RNG states), in rank order,
-    to store in its checkpoint; the other ranks get None. A plain run has no other ranks: []."""
+def gather_rank_states(state):  # rank 0 gets every other rank's own state in rank order, others None; plain: []
     if not distributed():
         return []
     states = [None] * dist.get_world_size() if dist.get_rank() == 0 else None
@@ -1055,294 +1292,21 @@ def gather_rank_states(state):
     return states[1:] if states is not None else None
 
 
-def check_in_sync(modules, where):
-    """Drift check: every parameter must be bitwise equal on all ranks (elementwise min == max over
-    ranks, two collectives); stop every rank with a clear error if not."""
-    if not distributed():
-        return
-    flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()]).to(backend_device())
-    low, high = flat.clone(), flat.clone()
-    dist.all_reduce(low, dist.ReduceOp.MIN)
-    dist.all_reduce(high, dist.ReduceOp.MAX)
-    differ = int((low != high).sum())
-    if differ:
-        fail(f"rank {dist.get_rank()}: {differ} of {flat.numel()} parameters differ across the "
-             f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
+def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
+    if distributed():
+        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        high = low.clone()
+        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
+        if differ := int((low != high).sum()):
+            fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
+                 f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 
 
-class SilentWriter:
-    """The TensorBoard writer of ranks other than 0: only rank 0 writes."""
-
+class SilentWriter:  # the TensorBoard writer of ranks other than 0: only rank 0 writes
     def __getattr__(self, name):
         return lambda *args, **kwargs: None
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    args.maze = resolve_maze(args.maze)
-    validate_args(args)
-    ckpt = None
-    if args.resume is not None and args.evaluate is not None:
-        fail("--resume and --evaluate exclude each other: give one.")
-    rank, world_size = init_distributed(args)  # (0, 1) in a plain run
-    if args.resume is not None:
-        ckpt = load_checkpoint(args.resume, "--resume")
-        keep = {"n_epochs": args.n_epochs, "cuda": args.cuda, "capture_video": args.capture_video,
-                "resume": args.resume, "evaluate": None, "dist_backend": args.dist_backend,
-                "dist_timeout_s": args.dist_timeout_s}
-        args = Args(**{**ckpt["args"], **keep})
-        validate_args(args)
-        if ckpt.get("world_size", 1) != world_size:
-            saved = ckpt.get("world_size", 1)
-            how = "plain python" if saved == 1 else f"torchrun --nproc-per-node {saved} (or as many workers over --nnodes)"
-            fail(f"--resume {args.resume!r} was written by {saved} worker(s) and holds each one's buffer and RNG "
-                 f"state; this run has {world_size}. Resume it with {how}.")
-        if args.n_epochs <= ckpt["epoch"]:
-            fail(f"--n-epochs {args.n_epochs}: the checkpoint has already finished {ckpt['epoch']} epochs.")
-    elif args.evaluate is not None:
-        ckpt = load_checkpoint(args.evaluate, "--evaluate")
-        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "hidden_dim"):
-            setattr(args, key, ckpt["args"][key])
-    T = args.max_episode_steps or EPISODE_STEPS[args.maze]
-    env_name = f"AntMaze_{args.maze}"
-    if args.evaluate is None and args.buffer_size < T * args.num_envs:
-        fail(f"--buffer-size {args.buffer_size} must hold at least one cycle: >= T * num_envs = {T * args.num_envs}.")
-
-    if args.resume is not None:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(os.path.abspath(args.resume))
-    else:
-        tag = "eval" if args.evaluate is not None else args.exp_name
-        run_name = broadcast_object(f"{env_name}__{tag}__{args.seed}__{int(time.time())}")
-        run_dir = os.path.join("runs", run_name)
-    if rank == 0:  # only rank 0 writes
-        os.makedirs(run_dir, exist_ok=True)
-    args.capture_video = args.capture_video and rank == 0
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
-
-    seed = rank_seed(args.seed, rank)  # each worker explores on its own
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    rng = np.random.default_rng(seed)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
-
-    def compute_reward(achieved_goal, desired_goal, info):
-        return sparse_reward(achieved_goal, desired_goal, args.success_radius)
-
-    eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
-                             args.capture_video, rank)
-    space = eval_envs.single_observation_space
-    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim = eval_envs.single_action_space.shape[0]
-
-    # Algorithm 1, lines 1-2: replay buffer, policy and value networks with their targets
-    actor = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    critic = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    obs_norm, goal_norm = Normalizer(obs_dim), Normalizer(goal_dim)
-
-    if args.evaluate is not None:
-        actor.load_state_dict(ckpt["actor"])
-        obs_norm.load_state_dict(ckpt["obs_norm"])
-        goal_norm.load_state_dict(ckpt["goal_norm"])
-        writer = SummaryWriter(run_dir)
-        frames = [] if args.capture_video else None
-        result, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
-        for key, value in result.items():
-            writer.add_scalar(f"eval/{key}", value, ckpt.get("epoch", 0))
-        with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
-            f.write("model,maze,T,n_test_rollouts,env_action_noise,success_rate,final_distance,min_distance\n"
-                    f"{args.evaluate},{args.maze},{T},{args.n_test_rollouts},{args.env_action_noise},"
-                    f"{result['success_rate']},{result['final_distance']},{result['min_distance']}\n")
-        if frames:
-            imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=50, loop=0)
-        print(f"evaluate {args.evaluate}: success_rate {result['success_rate']:.3f}, final distance "
-              f"{result['final_distance']:.2f}, closest {result['min_distance']:.2f} over {args.n_test_rollouts} "
-              f"test episodes on {env_name} (written to {run_dir})")
-        writer.close()
-        sys.exit(0)
-
-    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank)
-    actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
-    broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
-    actor_target.load_state_dict(actor.state_dict())
-    critic_target.load_state_dict(critic.state_dict())
-    networks = [actor, critic, actor_target, critic_target]  # what the drift check compares
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.critic_lr)
-    buffer = ReplayBuffer(args.buffer_size, T, obs_dim, goal_dim, act_dim, args.subgoal_merge_tol)
-
-    start_epoch, episodes_seen, global_step, updates_done, best_success, elapsed, rows = 0, 0, 0, 0, -1.0, 0.0, []
-    if ckpt is not None:
-        for name, module in [("actor", actor), ("critic", critic), ("actor_target", actor_target),
-                             ("critic_target", critic_target), ("actor_optimizer", actor_optimizer),
-                             ("critic_optimizer", critic_optimizer), ("obs_norm", obs_norm),
-                             ("goal_norm", goal_norm)]:
-            module.load_state_dict(ckpt[name])
-        own = ckpt if rank == 0 else ckpt["ranks"][rank - 1]  # this worker's buffer and RNG states
-        buffer.load_state_dict(own["buffer"])
-        random.setstate(own["python_rng"])
-        rng.bit_generator.state = own["numpy_rng"]
-        torch.set_rng_state(own["torch_rng"])
-        if own["cuda_rng"] and device.type == "cuda":
-            torch.cuda.set_rng_state_all(own["cuda_rng"])
-        set_env_rng_states(envs, own["env_rng"])
-        set_env_rng_states(eval_envs, own["eval_env_rng"])
-        start_epoch, episodes_seen, global_step = ckpt["epoch"], ckpt["episodes"], ckpt["env_steps"]
-        updates_done, best_success, elapsed, rows = ckpt["updates"], ckpt["best_success"], ckpt["wall_s"], ckpt["progress"]
-        print(f"resuming {run_name} after epoch {start_epoch} (settings from the checkpoint)")
-
-    writer = SummaryWriter(run_dir, purge_step=start_epoch if ckpt is not None else None) if rank == 0 else SilentWriter()
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
-    progress_path = os.path.join(run_dir, "progress.csv")
-    if rank == 0:
-        write_progress(progress_path, rows)
-    print(f"{SCRIPT} on {env_name}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, K={args.n_subgoals}, "
-          f"buffer {buffer.capacity} episodes ({buffer.nbytes / 2**20:.0f} MiB), device {device}, "
-          f"prior {str(prior_dtype).replace('torch.', '')}, output {run_dir}")
-
-    start_time = time.time() - elapsed
-    # Algorithm 1, line 3
-    for epoch in range(start_epoch, args.n_epochs):
-        rollout_s = update_s = 0.0
-        loss_sums, n_updates, train_successes, train_closest, distinct, prior_rows = {}, 0, [], [], 0, 0
-        offset_counts = np.zeros(T + 1, np.int64)
-        epoch_start_step = global_step
-        epoch_start = time.time()
-        for cycle in range(args.n_cycles):
-            # Algorithm 1, lines 4-5: a random goal from a random start, collect with pi, store
-            t0 = time.time()
-            episodes, stats = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
-            buffer.store(episodes)
-            stored = buffer.data["sg_rep"][(buffer.ptr - np.arange(1, args.num_envs + 1)) % buffer.capacity]
-            distinct += int((stored == np.arange(T + 1)).sum())  # components of the new episodes
-            train_successes.extend(stats["success"])
-            train_closest.extend(stats["min_distance"])
-            episodes_seen += args.num_envs * world_size  # every worker collected as many
-            global_step += args.num_envs * T * world_size
-            # normalisers from a relabelled sample of the new episodes
-            sample = relabel_future(episodes, args.num_envs * T, args.relabel_ratio, compute_reward, rng)
-            obs_norm.update(sample["obs"])
-            goal_norm.update(sample["goal"])
-            rollout_s += time.time() - t0
-
-            # Algorithm 1, line 6
-            t0 = time.time()
-            for block in range(args.n_update_blocks):
-                for _ in range(args.n_batches):
-                    # Algorithm 1, lines 7-8: sample a minibatch, relabel with future achieved goals;
-                    # Eq. (14)'s K subgoals per sample, repeated ones merged
-                    batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
-                                                         goal_norm, rng, device)
-                    prior_rows += len(subgoals["row_sample"])
-                    offset_counts += np.bincount(sample["offset"], minlength=T + 1)
-                    # Algorithm 1, lines 9-13
-                    losses = update(batch, subgoals, actor, actor_target, critic, critic_target,
-                                    actor_optimizer, critic_optimizer, args, prior_dtype)
-                    for key, value in losses.items():
-                        loss_sums[key] = loss_sums.get(key, 0.0) + value
-                    n_updates += 1
-                    if args.sync_check_every and (updates_done + n_updates) % args.sync_check_every == 0:
-                        check_in_sync(networks, f"after update {updates_done + n_updates}")
-                # Algorithm 1, line 14: soft update of the target networks
-                soft_update(actor_target, actor, args.polyak)
-                soft_update(critic_target, critic, args.polyak)
-            for key, value in loss_sums.items():
-                if not torch.isfinite(value):
-                    fail(f"non-finite {key} in epoch {epoch + 1}, cycle {cycle + 1}; stopping. The last good "
-                         f"checkpoint is {os.path.join(run_dir, 'checkpoint.pt')}.")
-            update_s += time.time() - t0
-            if epoch == start_epoch and cycle == 0:
-                show_progress(time_estimate(rollout_s, update_s, n_updates, args, args.n_epochs - start_epoch), final=True)
-            sps = int((global_step - epoch_start_step) / (time.time() - epoch_start))
-            if not sys.stdout.isatty() and (cycle + 1) % max(1, args.n_cycles // 5) != 0:
-                continue
-            show_progress(f"epoch {epoch + 1}/{args.n_epochs} cycle {cycle + 1}/{args.n_cycles} "
-                          f"episodes {episodes_seen} SPS {sps}")
-        updates_done += n_updates
-
-        # test episodes from the start cell to the goal cell, deterministic policy
-        t0 = time.time()
-        frames = [] if args.capture_video else None
-        result, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
-        result = {key: mean_over_ranks(value) for key, value in result.items()}
-        eval_s = time.time() - t0
-        if frames:
-            imageio.mimsave(os.path.join(run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=50, loop=0)
-
-        means = {key: float(value) / n_updates for key, value in loss_sums.items()}
-        row = {"epoch": epoch + 1, "episodes": episodes_seen, "env_steps": global_step, "updates": updates_done,
-               **result, "train_success_rate": mean_over_ranks(float(np.mean(train_successes))),
-               "train_min_distance": mean_over_ranks(float(np.mean(train_closest))), **means,
-               "distinct_subgoals": round(distinct / (args.n_cycles * args.num_envs), 3),
-               "prior_rows": round(prior_rows / n_updates, 1),
-               "wall_s": round(time.time() - start_time, 2), "rollout_s": round(rollout_s, 2),
-               "update_s": round(update_s, 2), "eval_s": round(eval_s, 2)}
-        rows.append(row)
-        step = epoch + 1
-        for key in ("success_rate", "final_distance", "min_distance"):
-            writer.add_scalar(f"eval/{key}", result[key], step)
-        writer.add_scalar("train/success_rate", row["train_success_rate"], step)
-        writer.add_scalar("train/min_distance", row["train_min_distance"], step)
-        for key in ("critic_loss", "q_bc_loss", "kl_loss"):
-            writer.add_scalar(f"losses/{key}", means[key], step)
-        writer.add_scalar("losses/kl_estimate", means["kl"], step)
-        writer.add_scalar("prior/kl_fraction", means["kl_fraction"], step)
-        writer.add_scalar("losses/mean_q", means["mean_q"], step)
-        writer.add_scalar("policy/log_std", means["log_std"], step)
-        writer.add_scalar("policy/abs_action", means["abs_action"], step)
-        writer.add_scalar("prior/distinct_subgoals_per_episode", row["distinct_subgoals"], step)
-        writer.add_scalar("prior/rows_per_update", row["prior_rows"], step)
-        writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), step)
-        writer.add_scalar("charts/episodes", episodes_seen, step)
-        writer.add_scalar("charts/env_steps", global_step, step)
-        for key in ("rollout_s", "update_s", "eval_s"):
-            writer.add_scalar(f"time/{key}", row[key], step)
-        offsets = np.repeat(np.arange(1, T + 1), offset_counts[1:])  # Fig. 2: relabel offsets used
-        if len(offsets):
-            writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
-        if len(lengths):  # Fig. 6: lengths of successful test episodes
-            writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
-        show_progress(f"epoch {epoch + 1}/{args.n_epochs} | episodes {episodes_seen} | env_steps {global_step} | "
-                      f"success_rate {result['success_rate']:.3f} | final distance {result['final_distance']:.2f} | "
-                      f"closest {result['min_distance']:.2f} | wall {row['wall_s']:.0f}s (rollout {rollout_s:.0f}s, "
-                      f"update {update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
-
-        if args.save_model:
-            check_in_sync(networks, f"before saving epoch {epoch + 1}")
-            own = {"buffer": buffer.state_dict(), "python_rng": random.getstate(),
-                   "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                   "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else [],
-                   "env_rng": env_rng_states(envs), "eval_env_rng": env_rng_states(eval_envs)}  # this worker's own state
-            others = gather_rank_states(own)  # the other workers' own states, for rank 0's one checkpoint
-        if args.save_model and rank == 0:
-            state = {"script": SCRIPT, "args": asdict(args), "run_name": run_name, "epoch": epoch + 1,
-                     "actor": actor.state_dict(), "obs_norm": obs_norm.state_dict(),
-                     "goal_norm": goal_norm.state_dict(), "success_rate": result["success_rate"]}
-            if result["success_rate"] > best_success:
-                best_success = result["success_rate"]
-                save_atomic(state, os.path.join(run_dir, "best_model.pt"))
-            state.update({
-                "critic": critic.state_dict(), "actor_target": actor_target.state_dict(),
-                "critic_target": critic_target.state_dict(), "actor_optimizer": actor_optimizer.state_dict(),
-                "critic_optimizer": critic_optimizer.state_dict(),
-                **own, "world_size": world_size, "ranks": others, "episodes": episodes_seen, "env_steps": global_step,
-                "updates": updates_done, "best_success": best_success, "wall_s": time.time() - start_time,
-                "progress": rows,
-            })
-            save_atomic(state, os.path.join(run_dir, "checkpoint.pt"))
-        if rank == 0:
-            write_progress(progress_path, rows)
-
-    envs.close()
-    eval_envs.close()
-    writer.close()
-    if distributed():
-        dist.destroy_process_group()
+    main(tyro.cli(Args))

@@ -175,6 +175,15 @@ def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
     return envs
 
 
+def env_rng_states(envs):
+    return [env.unwrapped.np_random.bit_generator.state for env in envs.envs]
+
+
+def set_env_rng_states(envs, states):
+    for env, state in zip(envs.envs, states):
+        env.unwrapped.np_random.bit_generator.state = state
+
+
 # ---------------------------------------------------------------------------------------------
 # Normaliser (running mean / std, as Plappert et al. 2018)
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
@@ -1020,15 +1029,6 @@ def finish(run, writer):
     writer.close()
     if distributed():
         dist.destroy_process_group()
-
-
-def env_rng_states(envs):
-    return [env.unwrapped.np_random.bit_generator.state for env in envs.envs]
-
-
-def set_env_rng_states(envs, states):
-    for env, state in zip(envs.envs, states):
-        env.unwrapped.np_random.bit_generator.state = state
 
 
 def load_checkpoint(path, flag):

@@ -17,6 +17,20 @@ TINY = ["--env-id", "FetchReach-v4", "--n-cycles", "2", "--num-envs", "2", "--n-
         "--batch-size", "32", "--n-test-rollouts", "4"]
 
 
+# GCQS_TEST_PRIOR_DTYPE=float32 runs the suite as on a CPU without AVX512-BF16 / AMX, where
+# `--prior-dtype auto` is float32: every GCQS script run gets `--prior-dtype float32`, and in-process
+# code sees no native bfloat16 (the bf16-only tests skip, as on such a machine).
+FORCED_PRIOR_DTYPE = os.environ.get("GCQS_TEST_PRIOR_DTYPE")
+GCQS_SCRIPTS = ("gcqs", "antmaze_gcqs")
+
+
+def with_prior_dtype(name, args):
+    args = list(args)
+    if FORCED_PRIOR_DTYPE and name in GCQS_SCRIPTS and "--prior-dtype" not in args:
+        args += ["--prior-dtype", FORCED_PRIOR_DTYPE]
+    return args
+
+
 @lru_cache(maxsize=None)
 def load(name):
     spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
@@ -27,6 +41,7 @@ def load(name):
 
 def run_script(name, args, cwd, timeout=600):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    args = with_prior_dtype(name, args)
     return subprocess.run([sys.executable, str(ROOT / f"{name}.py"), *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, env=env)
 
@@ -47,6 +62,21 @@ def only_run_dir(cwd):
 def run_torchrun(path, args, cwd, nproc=2, timeout=300, env=None):
     """`torchrun --standalone --nproc-per-node nproc path args` (an algorithm script or a test helper)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+    if Path(path).stem != "torchrun_pieces":  # a script, or torchrun_dump.py running the script args[0]
+        script = Path(str(args[0])).stem if Path(path).stem == "torchrun_dump" else Path(path).stem
+        args = with_prior_dtype(script, args)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
                str(path), *map(str, args)]
     return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def no_native_bf16_when_forced(monkeypatch):
+    if FORCED_PRIOR_DTYPE == "float32":
+        import torch
+
+        for check in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+            monkeypatch.setattr(torch.cpu, check, lambda: False, raising=False)

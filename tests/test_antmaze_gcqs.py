@@ -293,10 +293,10 @@ def test_k_subgoal_prior_density_is_unbiased_for_the_whole_episode():
 
 # ---------------------------------------------------------------------------------------------
 # Twins of gcqs.py's pieces: the same code, same inputs and same outputs
-TWINS = ["Normalizer", "relabel_future", "merge_subgoals", "allowed_subgoals", "distinct_subgoals", "Actor", "EnsembleLinear", "Critic",
-         "gaussian_log_prob", "segment_logsumexp", "prior_forward", "prior_log_prob", "kl_estimate",
-         "resolve_prior_dtype", "soft_update", "update", "policy_action", "fail", "load_checkpoint", "save_atomic",
-         "write_progress", "time_estimate", "show_progress"]
+TWINS = ["Normalizer", "ReplayBuffer", "relabel_future", "merge_subgoals", "allowed_subgoals", "distinct_subgoals",
+         "Actor", "EnsembleLinear", "Critic", "gaussian_log_prob", "segment_logsumexp", "prior_forward",
+         "prior_log_prob", "kl_estimate", "resolve_prior_dtype", "soft_update", "update", "policy_action",
+         "explore_action", "fail", "load_checkpoint", "save_atomic", "write_progress", "time_estimate", "show_progress"]
 
 
 def definitions(name):
@@ -314,11 +314,9 @@ def definitions(name):
 
 
 def test_twin_pieces_are_gcqs_code():
-    """A change to one of gcqs.py's pieces that this copy misses fails here (the buffer differs
-    only by `nbytes` and by gcqs.py's restore path for checkpoints from before sg_rep)."""
+    """A change to one of gcqs.py's pieces that this copy misses fails here."""
     ours, theirs = definitions("antmaze_gcqs"), definitions("gcqs")
-    for name in TWINS + ["ReplayBuffer.__init__", "ReplayBuffer.store", "ReplayBuffer.episodes",
-                         "ReplayBuffer.state_dict"]:
+    for name in TWINS:
         assert ours[name] == theirs[name], name
 
 

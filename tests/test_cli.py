@@ -194,3 +194,35 @@ def test_step2_raw_goals_changes_the_run(tmp_path):
     assert np.isfinite(float(rows["raw"]["kl"])) and np.isfinite(float(rows["raw"]["kl_loss"]))
     assert rows["raw"]["kl"] != rows["normalised"]["kl"]
     assert rows["raw"]["kl_loss"] != rows["normalised"]["kl_loss"]
+
+
+@pytest.mark.parametrize("script", RL_SCRIPTS)
+def test_ctrl_c_ends_with_one_line_naming_the_checkpoint(script, tmp_path):
+    """SIGINT (Ctrl-C) after the first checkpoint: exit 130, no traceback, one line that names the
+    checkpoint and the command that continues the run; that command works."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    proc = subprocess.Popen([sys.executable, str(ROOT / f"{script}.py"), *TINY, "--n-epochs", "200"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1.0)  # inside a later epoch
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    (line,) = [line for line in err.splitlines() if "Ctrl-C" in line]
+    (ckpt,) = tmp_path.glob("runs/*/checkpoint.pt")
+    assert f"the last checkpoint is runs/{ckpt.parent.name}/checkpoint.pt" in line
+    command = line.split("continue with: ")[1].split()
+    assert command[:4] == ["python", f"{script}.py", "--resume", f"runs/{ckpt.parent.name}/checkpoint.pt"]
+    done = torch.load(ckpt, weights_only=True)["epoch"]
+    proc = run_script(script, [*command[2:4], "--n-epochs", str(done + 1)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(read_progress(ckpt.parent)) == done + 1

@@ -14,9 +14,15 @@ if "gcqs" in RL_SCRIPTS:  # the prior in float32 too (the default is bfloat16 wh
     CASES.append(("gcqs", ["--bc-action", "sample"]))  # the public code's BC term, no longer the default
 
 
+# The budget is the epochs; the wall-clock limit only catches a hang. It is far above 3x the slowest
+# case measured here with a float32 prior (docs/speed.md, "Test suite"), so a machine without
+# bf16 and with a training run beside it still finishes.
+HANG_S = 1200
+
+
 @pytest.mark.parametrize("script, extra", CASES)
 def test_fetch_reach_learns(script, extra, tmp_path):
-    proc = run_script(script, BUDGET + extra, tmp_path, timeout=180)
+    proc = run_script(script, BUDGET + extra, tmp_path, timeout=HANG_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     success = [float(r["success_rate"]) for r in read_progress(only_run_dir(tmp_path))]
     assert len(success) == 8

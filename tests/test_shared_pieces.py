@@ -144,27 +144,62 @@ def test_env_seeds_do_not_overlap(script):
     again.close()
 
 
-# The torch.distributed pieces (torchrun) are the same code in every script.
-DISTRIBUTED_PIECES = ["init_distributed", "rank_seed", "distributed", "backend_device", "broadcast_parameters",
-                      "all_reduce_grads", "sum_over_ranks", "mean_over_ranks", "broadcast_object",
-                      "gather_rank_states", "check_in_sync", "SilentWriter"]
-
-
-def top_level_source(name):
+# Pieces that several scripts carry identically sit under a heading comment "# Shared by a.py, b.py"
+# naming those scripts; the group runs to the next heading, a "# This file's own" line, a section rule
+# ("# ---" or "# ===") or the `if __name__` line.
+def shared_groups(name):
+    """{(files named by the heading, piece name): source} of every top-level def, class and
+    assignment inside a "# Shared by" group of `name`.py."""
     import ast
+    import re
 
     from conftest import ROOT
 
     source = (ROOT / f"{name}.py").read_text()
-    return {node.name: ast.get_source_segment(source, node) for node in ast.parse(source).body
-            if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    lines = source.splitlines()
+    group, owner = None, {}
+    for number, line in enumerate(lines, 1):
+        if line.startswith("# Shared by "):
+            group = tuple(re.findall(r"(\w+)\.py", line))
+        elif line.startswith(("# This file's own", "# ---", "# ===", "if __name__")):
+            group = None
+        owner[number] = group
+    found = {}
+    for node in ast.parse(source).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            key = node.name
+        elif isinstance(node, ast.Assign):
+            key = ", ".join(ast.unparse(t) for t in node.targets)
+        else:
+            continue
+        start = node.decorator_list[0].lineno if getattr(node, "decorator_list", None) else node.lineno
+        if owner.get(start):
+            found[(owner[start], key)] = "\n".join(lines[start - 1: node.end_lineno])
+    return found
 
 
 @pytest.mark.parametrize("script", TWIN_SCRIPTS)
-def test_distributed_pieces_are_twins(script):
-    ours, theirs = top_level_source(script), top_level_source("gcqs")
-    for name in DISTRIBUTED_PIECES:
-        assert ours[name] == theirs[name], name
+def test_shared_pieces_are_identical_in_every_script_that_names_them(script):
+    ours = shared_groups(script)
+    assert len(ours) >= 25, f"{script}.py: only {len(ours)} shared pieces found"
+    for (files, piece), source in ours.items():
+        assert script in files, f"{script}.py: a group of {piece} that does not name {script}.py"
+        for other in files:
+            theirs = shared_groups(other)
+            assert (files, piece) in theirs, f"{piece}: shared with {other}.py by {script}.py's heading, not there"
+            assert theirs[(files, piece)] == source, f"{piece} differs between {script}.py and {other}.py"
+
+
+def test_the_torchrun_pieces_are_shared_by_all_four():
+    pieces = {piece for files, piece in shared_groups("gcqs") if len(files) == 4}
+    assert {"init_distributed", "rank_seed", "distributed", "broadcast_parameters", "all_reduce_grads",
+            "sum_over_ranks", "mean_over_ranks", "broadcast_object", "gather_rank_states", "check_in_sync",
+            "SilentWriter", "Normalizer", "relabel_future", "soft_update", "save_checkpoint", "restore",
+            "optimizer_step", "load_checkpoint", "save_atomic", "stop_on_ctrl_c"} <= pieces
+
+
+@pytest.mark.parametrize("script", TWIN_SCRIPTS)
+def test_distributed_flags_are_the_same(script):
     m, gcqs = load(script), load("gcqs")
     for field in ("dist_backend", "dist_timeout_s", "sync_check_every"):
         assert getattr(m.Args(), field) == getattr(gcqs.Args(), field), field

@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, TINY, TWIN_SCRIPTS, only_run_dir, read_progress, run_torchrun
+from conftest import ROOT, TINY, TWIN_SCRIPTS, only_run_dir, read_progress, run_torchrun, with_prior_dtype
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DUMP = os.path.join(HERE, "torchrun_dump.py")
@@ -51,6 +51,7 @@ def dumped_run(script, args, cwd, nproc):
         proc = run_torchrun(DUMP, [path, *extra, *args], cwd, nproc)
     else:
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        args = with_prior_dtype(script, args)
         proc = subprocess.run([sys.executable, DUMP, path, *extra, *args], cwd=cwd, capture_output=True,
                               text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
