@@ -264,7 +264,7 @@ def diagnose(ckpt, args):
     for _ in range(args.noise_draws):
         u = mu + log_std.exp() * torch.randn_like(mu)
         kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
-    kl = torch.where(has_prior, kl, 0.0)  # a sample without subgoals has no KL term (`--subgoals ahead`)
+        kl = torch.where(has_prior, kl, 0.0)
         q = critic(x_g, torch.tanh(u)).min(0).values
         (g_kl,) = torch.autograd.grad((beta * kl).sum(), mu)
         (g_q,) = torch.autograd.grad((-q).sum(), mu)

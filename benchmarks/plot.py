@@ -29,7 +29,6 @@ import csv
 import glob
 import importlib.util
 import json
-import os
 import re
 import subprocess
 from dataclasses import dataclass
