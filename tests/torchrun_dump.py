@@ -9,16 +9,6 @@ import torch
 
 script, dump_dir, *argv = sys.argv[1:]
 sys.argv = [script, *argv]
-if "def main(args)" not in open(script).read():  # a script whose loop is still at module level
-    import runpy
-
-    final = runpy.run_path(script, run_name="__main__")
-    names = ["actor", "critic", "actor_target", "critic_target", "actor_optimizer", "critic_optimizer",
-             "obs_norm", "goal_norm", "buffer"]
-    state = {name: final[name].state_dict() for name in names}
-    state["rank"] = int(os.environ.get("RANK", 0))
-    torch.save(state, os.path.join(dump_dir, f"rank{state['rank']}.pt"))
-    sys.exit(0)
 spec = importlib.util.spec_from_file_location(os.path.basename(script)[:-3], script)
 module = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(module)
