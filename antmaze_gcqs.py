@@ -1,25 +1,16 @@
 # GCQS on the paper's long-horizon AntMazes (Section 6.2, Fig. 7), in one file. Docs: docs/antmaze.md
-"""GCQS (Algorithm 1) on the ant mazes of Section 6.2, built on gymnasium-robotics `AntMaze_*-v5`:
-`python antmaze_gcqs.py --maze U`. The algorithm is gcqs.py's, in gcqs.py's reading order: Args,
-mazes and env, normaliser, replay buffer and `future` relabeller, K subgoals (Eq. 14), actor and
-twin-Q critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14). Below the banner
-"Running it" sit checkpoints, many workers and input checks. A comment "# Shared by a.py, b.py"
-heads pieces that those scripts carry identically (tests/test_shared_pieces.py).
+"""GCQS (Algorithm 1) on gymnasium-robotics' `AntMaze_*-v5`, `python antmaze_gcqs.py --maze U`, in gcqs.py's reading
+order: Args, mazes and env, normaliser, buffer, K subgoals (Eq. 14), networks, update, rollouts, `main`, "Running it".
+"# Shared by a.py, b.py" heads pieces those scripts carry identically (tests/test_shared_pieces.py).
 
-Where this script differs from the paper's benchmark (HIGL / PIG / BEAG) and from gcqs.py:
-- `--maze` U, S, Pi, Omega are the benchmark's layouts, through gymnasium's `maze_map`; UMaze, Medium,
-  Large are gymnasium's own (corner (1, 1) to the far corner). The paper's undefined "L" is `Large`.
-- Cells are 4 units (gymnasium's fixed scaling) against the benchmark's 8, the success radius 0.45
-  against 2.5 (`--success-radius 1.25` is the benchmark's per cell), the ant's actions [-1, 1] against +-30.
-- Training: a goal in a random free cell, a start in another. Test: the layout's start cell to its goal
-  cell. One goal per episode (`continuing_task=True, reset_target=False`; gymnasium's `reset_target=True`
-  redraws the goal once it is reached, whatever its docstring says), so every episode runs T steps.
-- Success: within the radius at any step of the episode; rewards are the Fetch tasks' -1 / 0 (gymnasium's
-  sparse AntMaze reward is 0 / 1).
-- Observation: the torso's x, y (the achieved goal), then gymnasium's 27 ant values (29; the benchmark's
-  30 less its time feature t/1000); `--contact-forces` keeps gymnasium's 78 contact forces.
-- The prior of Eq. (14) takes K = `--n-subgoals` draws, uniform with replacement, from the achieved goals
-  `--subgoals` allows, instead of all T+1: an unbiased estimate of the mixture, at most B*K rows per update.
+Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (docs/antmaze.md has the detail):
+- `--maze` U, S, Pi, Omega are the benchmark's layouts (via `maze_map`); UMaze, Medium, Large gymnasium's (L: Large).
+- Cells of 4 units against 8, success radius 0.45 against 2.5 (1.25 per cell), the ant's actions [-1, 1] against +-30.
+- Training: a goal in a random free cell from a start in another; test: the layout's start cell to its goal cell.
+- One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
+- Rewards: the Fetch tasks' -1 / 0 (gymnasium's sparse AntMaze reward is 0 / 1).
+- Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
+- Eq. (14)'s prior: K = `--n-subgoals` draws with replacement from the allowed achieved goals, not all T+1 (unbiased).
 - Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes.
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
@@ -104,19 +95,15 @@ class Args:
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
-    """the action Eq. (12)'s BC term compares with the buffer's: tanh(mu), or a sample as the public
-    code (which drives sigma to 0; docs/results-fetchpush.md)"""
+    """Eq. (12)'s BC action: tanh(mu), or a sample as the public code (sigma -> 0: docs/results-fetchpush.md)"""
     n_subgoals: int = 64
     """K, subgoals per sample in Eq. (14)'s prior, drawn with replacement: <= B*K rows per update (docs/speed.md)"""
     subgoals: Literal["all", "future", "ahead"] = "all"
-    """the subgoals of Eq. (14) for a sample at time t: all: ag[0..T] (public code); future: ag[t+1..T];
-    ahead: future less those ag[t] already reaches (a sample left with none has no KL term)"""
+    """Eq. (14)'s subgoals at t: all ag[0..T] (public code), future ag[t+1..T], ahead: future less what ag[t] reaches"""
     subgoal_merge_tol: float = 1e-6
-    """achieved goals of one episode within this max-abs distance (raw units) are one component of the
-    prior, weighted by their count (docs/speed.md); draws of the same step always are"""
+    """an episode's achieved goals within this max-abs distance (raw units) are one prior component (docs/speed.md)"""
     prior_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """dtype of the prior's target-actor forward, Eq. (14); auto: bfloat16 where the CPU / GPU has it
-    natively, float32 elsewhere (docs/speed.md)"""
+    """dtype of the prior's forward, Eq. (14); auto: bfloat16 where the CPU / GPU has it natively (docs/speed.md)"""
     prior_chunk_rows: int = 4096
     """rows per chunk of the prior's forward (cache-sized chunks are faster: docs/speed.md)"""
     random_eps: float = 0.3
@@ -144,85 +131,69 @@ class Args:
 
 
 # ---------------------------------------------------------------------------------------------
-# Mazes (1 wall, 0 free, "r" the test start, "g" the test goal) and the environment
-R, G = "r", "g"
-BENCHMARK_MAZES = {
-    "U": [[1, 1, 1, 1, 1],
-          [1, R, 0, 0, 1],
-          [1, 1, 1, 0, 1],
-          [1, G, 0, 0, 1],
-          [1, 1, 1, 1, 1]],
-    "S": [[1, 1, 1, 1, 1, 1, 1],
-          [1, R, 0, 0, 0, 0, 1],
-          [1, 1, 1, 1, 1, 0, 1],
-          [1, 0, 0, 0, 0, 0, 1],
-          [1, 0, 1, 1, 1, 1, 1],
-          [1, 0, 0, 0, 0, G, 1],
-          [1, 1, 1, 1, 1, 1, 1]],
-    "Pi": [[1, 1, 1, 1, 1, 1, 1],
-           [1, 0, R, 1, G, 0, 1],
-           [1, 0, 1, 1, 1, 0, 1],
-           [1, 0, 0, 1, 0, 0, 1],
-           [1, 1, 0, 1, 0, 1, 1],
-           [1, 0, 0, 0, 0, 0, 1],
-           [1, 1, 1, 1, 1, 1, 1]],
-    "Omega": [[1, 1, 1, 1, 1, 1, 1],
-              [1, 0, 0, 0, 0, 0, 1],
-              [1, R, 1, 1, 1, 0, 1],
-              [1, 1, 1, 0, 0, 0, 1],
-              [1, G, 1, 1, 1, 0, 1],
-              [1, 0, 0, 0, 0, 0, 1],
-              [1, 1, 1, 1, 1, 1, 1]],
-}
+# Mazes and the environment
+def grid(rows):  # "111 101" -> [[1, 1, 1], [1, 0, 1]]: 1 wall, 0 free; any whitespace between rows
+    return [[int(cell) for cell in row] for row in rows.split()]
 
 
-def with_start_and_goal(layout, start, goal):
-    marked = [list(row) for row in layout]
-    marked[start[0]][start[1]], marked[goal[0]][goal[1]] = R, G
-    return marked
-
-
-MAZES = {
-    **BENCHMARK_MAZES,
-    "UMaze": with_start_and_goal(maps.U_MAZE, (1, 1), (3, 1)),
-    "Medium": with_start_and_goal(maps.MEDIUM_MAZE, (1, 1), (6, 6)),
-    "Large": with_start_and_goal(maps.LARGE_MAZE, (1, 1), (7, 9)),
+MAZES = {  # wall map (drawn row by row), test start cell, test goal cell (row, column)
+    "U": (grid("""11111
+                  10001
+                  11101
+                  10001
+                  11111"""), (1, 1), (3, 1)),
+    "S": (grid("""1111111
+                  1000001
+                  1111101
+                  1000001
+                  1011111
+                  1000001
+                  1111111"""), (1, 1), (5, 5)),
+    "Pi": (grid("""1111111
+                   1001001
+                   1011101
+                   1001001
+                   1101011
+                   1000001
+                   1111111"""), (1, 2), (1, 4)),
+    "Omega": (grid("""1111111
+                      1000001
+                      1011101
+                      1110001
+                      1011101
+                      1000001
+                      1111111"""), (2, 1), (4, 1)),
+    "UMaze": (maps.U_MAZE, (1, 1), (3, 1)),  # gymnasium's own layouts
+    "Medium": (maps.MEDIUM_MAZE, (1, 1), (6, 6)),
+    "Large": (maps.LARGE_MAZE, (1, 1), (7, 9)),
 }
 EPISODE_STEPS = {"U": 500, "S": 1000, "Pi": 1000, "Omega": 1000, "UMaze": 700, "Medium": 1000, "Large": 1000}
-MAZE_ALIASES = {"L": "Large"}
 CELL_SIZE = 4.0  # gymnasium-robotics' maze_size_scaling for the ant
 VIDEO_EVERY = 4  # one frame every 4 env steps (0.2 s of ant time)
 
 
 def resolve_maze(name):
     """The canonical maze name (any case; `L` is `Large`, with a notice), or exit listing the valid ones."""
+    if name.lower() == "l":
+        print(f"notice: the paper never defines its {name!r} maze; using gymnasium-robotics' Large")
+        return "Large"
     by_lower = {key.lower(): key for key in MAZES}
-    alias = {key.lower(): value for key, value in MAZE_ALIASES.items()}
-    if name.lower() in alias:
-        print(f"notice: the paper never defines its {name!r} maze; using gymnasium-robotics' {alias[name.lower()]}")
-        return alias[name.lower()]
     if name.lower() not in by_lower:
         close = difflib.get_close_matches(name.lower(), list(by_lower), n=1, cutoff=0.5)
         hint = f" Did you mean {by_lower[close[0]]}?" if close else ""
-        fail(f"--maze {name!r} is not a known maze. Valid mazes: {', '.join(MAZES)} (and L, an alias of "
-             f"Large).{hint}")
+        fail(f"--maze {name!r} is not a known maze. Valid mazes: {', '.join(MAZES)} (and L, an alias of Large).{hint}")
     return by_lower[name.lower()]
 
 
 def maze_cells(maze):
-    """Wall map for gymnasium (0 / 1 only: every free cell can be drawn), the test start and goal
-    cells, and the free cells, as (row, column) pairs."""
-    layout = MAZES[maze]
-    walls = [[1 if cell == 1 else 0 for cell in row] for row in layout]
-    start = next((i, j) for i, row in enumerate(layout) for j, cell in enumerate(row) if cell == R)
-    goal = next((i, j) for i, row in enumerate(layout) for j, cell in enumerate(row) if cell == G)
-    free = [(i, j) for i, row in enumerate(walls) for j, cell in enumerate(row) if cell == 0]
-    return walls, start, goal, free
+    """Wall map for gymnasium, the test start and goal cells, and the free cells, as (row, column) pairs."""
+    walls, start, goal = MAZES[maze]
+    return walls, start, goal, [(i, j) for i, row in enumerate(walls) for j, cell in enumerate(row) if cell == 0]
 
 
 def start_to_goal_options(maze):
     """Reset options of a test episode: start cell to goal cell."""
-    _, start, goal, _ = maze_cells(maze)
+    _, start, goal = MAZES[maze]
     return {"reset_cell": np.array(start), "goal_cell": np.array(goal)}
 
 
@@ -230,14 +201,6 @@ def video_shape(walls):
     """Frame width and height: 48 pixels a cell, at most 480 on the longer side (the ant stays visible)."""
     per_cell = min(48, 480 // max(len(walls), len(walls[0])))
     return per_cell * len(walls[0]), per_cell * len(walls)
-
-
-def top_down_camera(walls):
-    """A free camera straight above the maze's centre that sees all of it: the frame has the
-    maze's aspect, so fitting its rows into MuJoCo's vertical field of view (45 deg) fits both."""
-    extent = CELL_SIZE * len(walls)
-    return {"lookat": np.zeros(3), "distance": 1.1 * extent / 2 / math.tan(math.radians(22.5)),
-            "elevation": -90.0, "azimuth": 90.0}
 
 
 class AntPositionObservation(gym.ObservationWrapper):
@@ -261,23 +224,21 @@ def make_env(maze, T, contact_forces, render=False):
         # one goal per episode: continuing_task=True runs all T steps, reset_target=False keeps the goal
         kwargs = dict(maze_map=walls, continuing_task=True, reset_target=False, max_episode_steps=T,
                       include_cfrc_ext_in_observation=contact_forces)
-        if render:
+        if render:  # from above: the frame has the maze's aspect, so fitting its rows in the 45-deg fovy fits all
             width, height = video_shape(walls)
-            kwargs.update(render_mode="rgb_array", width=width, height=height,
-                          default_camera_config=top_down_camera(walls))
+            distance = 1.1 * (CELL_SIZE * len(walls)) / 2 / math.tan(math.radians(22.5))
+            kwargs.update(render_mode="rgb_array", width=width, height=height, default_camera_config={
+                "lookat": np.zeros(3), "distance": distance, "elevation": -90.0, "azimuth": 90.0})
         return AntPositionObservation(gym.make("AntMaze_UMaze-v5", **kwargs))
 
     return thunk
 
 
 def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False, rank=0):
-    """`n` envs stepped in lockstep; no autoreset, so every episode is exactly T steps. Env seeds
-    come from SeedSequence([seed, stream, rank]): no two seeds, streams (0 train, 1 test) or
-    torchrun ranks share one. Rank 0 (and a plain run) uses SeedSequence([seed, stream])."""
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(maze, T, contact_forces, render_first and i == 0) for i in range(n)],
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
+    """`n` envs in lockstep, no autoreset: every episode is exactly T steps. Seeds from SeedSequence([seed, stream,
+    rank]), rank left out for rank 0: no two seeds, streams (0 train, 1 test) or torchrun ranks share one."""
+    envs = gym.vector.SyncVectorEnv([make_env(maze, T, contact_forces, render_first and i == 0) for i in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     key = [seed, stream, rank] if rank > 0 else [seed, stream]
     envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
@@ -454,10 +415,8 @@ def distinct_subgoals(names):
 
 # This file's own
 def sample_subgoals(data, sample, mode, K, compute_reward, rng):
-    """Eq. (14)'s subgoals for each sample: K draws, uniform with replacement, from the achieved
-    goals that `--subgoals` allows; (1/K) sum_k N(u; mu(s, sg_k)) is an unbiased estimate of the
-    mixture over all of them. -> (B, K) time indices, -1 for a sample with none allowed. all and
-    future cost O(B K), whatever T is; ahead checks every future goal of each sample, O(B T)."""
+    """Eq. (14)'s subgoals: K draws per sample, uniform with replacement, from the achieved goals `--subgoals` allows
+    (an unbiased estimate of the mixture over all). -> (B, K) time indices, -1 where none is; O(B K), ahead O(B T)."""
     B, n = len(sample["t"]), data["ag"].shape[1]
     if mode == "all":
         return rng.integers(0, n, (B, K))
@@ -467,36 +426,26 @@ def sample_subgoals(data, sample, mode, K, compute_reward, rng):
     allowed = allowed_subgoals(data, sample, mode, compute_reward)  # (B, T+1)
     n_allowed = allowed.sum(1)
     pick = rng.integers(0, np.maximum(n_allowed, 1)[:, None], (B, K))  # the pick-th allowed goal
-    # find it in the running count of allowed goals, all rows in one sorted array
-    stride = n + 1
-    running = (np.cumsum(allowed, 1) + stride * np.arange(B)[:, None]).ravel()
-    flat = np.searchsorted(running, pick + 1 + stride * np.arange(B)[:, None])
-    return np.where(n_allowed[:, None] > 0, flat - n * np.arange(B)[:, None], -1)
+    rows = np.arange(B)[:, None]  # each row's running count of allowed goals, shifted to sort as one array
+    running = (np.cumsum(allowed, 1) + (n + 1) * rows).ravel()
+    column = np.searchsorted(running, pick + 1 + (n + 1) * rows) - n * rows
+    return np.where(n_allowed[:, None] > 0, column, -1)
 
 
 def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
-    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors)
-    and each sample's distinct subgoal rows; also the raw sample (its relabel offsets are logged).
-    Under `--subgoals all` / `future` nothing here is (B, T) sized: rows per update are at most B*K."""
+    """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors), each sample's
+    distinct subgoal rows (at most B*K; nothing (B, T) sized but under ahead) and the raw sample (for its offsets)."""
     sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
     times = sample_subgoals(data, sample, args.subgoals, args.n_subgoals, compute_reward, rng)  # (B, K)
     names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = distinct_subgoals(names)
-    batch = {
-        "obs": obs_norm.normalize(sample["obs"]),
-        "obs_next": obs_norm.normalize(sample["obs_next"]),
-        "goal": goal_norm.normalize(sample["goal"]),
-        "desired_goal": goal_norm.normalize(sample["desired_goal"]),
-        "action": sample["action"],
-        "reward": sample["reward"],
-    }
+    batch = {"obs": obs_norm.normalize(sample["obs"]), "obs_next": obs_norm.normalize(sample["obs_next"]),
+             "goal": goal_norm.normalize(sample["goal"]), "desired_goal": goal_norm.normalize(sample["desired_goal"]),
+             "action": sample["action"], "reward": sample["reward"]}
+    subgoals = {"row_sample": row_sample, "subgoal": goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]),
+                "log_weight": row_log_weight, "has_prior": np.bincount(row_sample, minlength=args.batch_size) > 0}
     batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
-    subgoals = {
-        "row_sample": torch.as_tensor(row_sample, device=device),
-        "subgoal": torch.as_tensor(goal_norm.normalize(data["ag"][sample["ep"][row_sample], row_t]), device=device),
-        "log_weight": torch.as_tensor(row_log_weight, device=device),
-        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
-    }
+    subgoals = {key: torch.as_tensor(value, device=device) for key, value in subgoals.items()}
     return batch, subgoals, sample
 
 
@@ -511,14 +460,9 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim, goal_dim, act_dim, hidden_dim=256):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim + goal_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim + goal_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
         self.mu = nn.Linear(hidden_dim, act_dim)
         self.log_std = nn.Linear(hidden_dim, act_dim)
 
@@ -546,15 +490,10 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, goal_dim, act_dim, hidden_dim=256, n_heads=2):
         super().__init__()
         self.n_heads = n_heads
-        self.net = nn.Sequential(
-            EnsembleLinear(n_heads, obs_dim + goal_dim + act_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, 1),
-        )
+        self.net = nn.Sequential(EnsembleLinear(n_heads, obs_dim + goal_dim + act_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, 1))
 
     def forward(self, x, a):
         xa = torch.cat([x, a], -1)
@@ -606,11 +545,9 @@ def resolve_prior_dtype(name, device):
     """`--prior-dtype auto`: bfloat16 where torch reports native bf16 support, float32 elsewhere."""
     if name != "auto":
         return getattr(torch, name)
-    if device.type == "cuda":
-        native = torch.cuda.is_bf16_supported()
-    else:
-        native = any(getattr(torch.cpu, check, lambda: False)()
-                     for check in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    native = torch.cuda.is_bf16_supported() if device.type == "cuda" else any(
+        getattr(torch.cpu, check, lambda: False)() for check in checks)
     return torch.bfloat16 if native else torch.float32
 
 
@@ -700,16 +637,14 @@ def explore_action(a, noise_eps, random_eps, rng):
 
 # This file's own
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, options=None, frames=None):
-    """Run one T-step episode in each env (Algorithm 1, lines 4-5: reset samples g ~ p(g), or
-    starts and aims where `options` say). Returns the episodes and, per episode: success (within
-    the radius at any step), the first step of success (-1: none), final and closest distance."""
+    """One T-step episode per env (Algorithm 1, lines 4-5: reset draws g ~ p(g), or as `options` say): the episodes
+    and per episode success (in the radius at any step), its first step (-1: none), final and closest distance."""
     n, max_action = envs.num_envs, envs.single_action_space.high
     ob, _ = envs.reset(options=options)
-    obs, ag, g, actions = [ob["observation"]], [ob["achieved_goal"]], [], []
-    first_success = np.full(n, -1)
-    closest = np.full(n, np.inf)
+    episodes = {"obs": [ob["observation"]], "ag": [ob["achieved_goal"]], "g": [], "actions": []}
+    first_success, closest = np.full(n, -1), np.full(n, np.inf)
     for t in range(T):
-        g.append(ob["desired_goal"])
+        episodes["g"].append(ob["desired_goal"])
         a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device,
                           deterministic=not explore and not args.eval_stochastic)
         if explore:
@@ -723,24 +658,26 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, opt
         distance = np.linalg.norm(ob["achieved_goal"] - ob["desired_goal"], axis=-1)
         closest = np.minimum(closest, distance)
         first_success[(first_success < 0) & (distance <= args.success_radius)] = t + 1
-        obs.append(ob["observation"]), ag.append(ob["achieved_goal"]), actions.append(a)
-    episodes = {"obs": np.stack(obs, 1).astype(np.float32), "ag": np.stack(ag, 1).astype(np.float32),
-                "g": np.stack(g, 1).astype(np.float32), "actions": np.stack(actions, 1).astype(np.float32)}
+        for key, value in (("obs", ob["observation"]), ("ag", ob["achieved_goal"]), ("actions", a)):
+            episodes[key].append(value)
+    episodes = {key: np.stack(value, 1).astype(np.float32) for key, value in episodes.items()}
     stats = {"success": (first_success > 0).astype(np.float64), "first_success": first_success,
              "final_distance": distance, "min_distance": closest}
     return episodes, stats
 
 
-def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, frames=None):
-    """Test episodes from the start cell to the goal cell: success rate, mean final and closest
-    distance to the goal over `n_test_rollouts`, and the lengths of the successful ones."""
-    stats = {}
+def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, gif=None):
+    """Test episodes from the start cell to the goal cell: success rate, mean final and closest distance to the
+    goal over `n_test_rollouts`, and the lengths of the successful ones; with a `gif` path, the first batch filmed."""
+    stats, frames = {}, [] if gif else None
     options = start_to_goal_options(args.maze)
     while len(stats.get("success", [])) < args.n_test_rollouts:
-        _, batch = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, False, options, frames)
-        frames = None  # only the first batch of episodes is filmed
+        filmed = None if stats else frames  # only the first batch of episodes
+        _, batch = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, False, options, filmed)
         for key, value in batch.items():
             stats[key] = np.concatenate([stats.get(key, []), value])
+    if frames:
+        imageio.mimsave(gif, frames, duration=50, loop=0)
     stats = {key: value[: args.n_test_rollouts] for key, value in stats.items()}
     lengths = stats["first_success"][stats["success"] > 0].astype(np.int64)
     return {"success_rate": float(stats["success"].mean()), "final_distance": float(stats["final_distance"].mean()),
@@ -766,9 +703,8 @@ def main(args):
     T = args.max_episode_steps or EPISODE_STEPS[args.maze]
     eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
                              args.capture_video, rank)
-    space = eval_envs.single_observation_space
+    space, act_dim = eval_envs.single_observation_space, eval_envs.single_action_space.shape[0]
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim = eval_envs.single_action_space.shape[0]
 
     # Algorithm 1, lines 1-2: replay buffer, policy and value networks with their targets
     actor = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
@@ -814,10 +750,9 @@ def main(args):
 
             # Algorithm 1, line 6
             t0 = time.time()
-            for block in range(args.n_update_blocks):
+            for _ in range(args.n_update_blocks):
                 for _ in range(args.n_batches):
-                    # Algorithm 1, lines 7-8: a minibatch relabelled with future achieved goals, and
-                    # Eq. (14)'s K subgoals per sample (`--subgoals`), repeated ones merged
+                    # Algorithm 1, lines 7-8: a minibatch relabelled with future goals; Eq. (14)'s K subgoals each
                     batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
                                                          goal_norm, rng, device)
                     # Algorithm 1, lines 9-13
@@ -843,15 +778,13 @@ def main(args):
 # =============================================================================================
 # Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
 # =============================================================================================
-PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "final_distance", "min_distance",
-                    "train_success_rate", "train_min_distance", "critic_loss", "q_bc_loss", "kl_loss", "kl",
-                    "kl_fraction", "mean_q", "log_std", "abs_action", "distinct_subgoals", "prior_rows", "wall_s",
-                    "rollout_s", "update_s", "eval_s"]
+PROGRESS_COLUMNS = ("epoch episodes env_steps updates success_rate final_distance min_distance train_success_rate "
+                    "train_min_distance critic_loss q_bc_loss kl_loss kl kl_fraction mean_q log_std abs_action "
+                    "distinct_subgoals prior_rows wall_s rollout_s update_s eval_s").split()
 
 
 class EpochLog:
-    """What an epoch's row averages: losses, subgoal and relabel statistics, training success and
-    closest distance, time per phase."""
+    """What an epoch's row averages: losses, subgoal and relabel counts, training success and distance, phase times."""
 
     def __init__(self, T, state):
         self.T, self.losses, self.n_updates, self.train_successes, self.train_closest = T, {}, 0, [], []
@@ -884,17 +817,15 @@ def log_epoch(run, writer, state, log, result, lengths, eval_s):
            "prior_rows": round(log.prior_rows / log.n_updates, 1), "wall_s": round(time.time() - run.start_time, 2),
            "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
     state.rows.append(row)
-    scalars = {**{f"eval/{key}": result[key] for key in ("success_rate", "final_distance", "min_distance")},
+    scalars = {**{f"eval/{key}": row[key] for key in ("success_rate", "final_distance", "min_distance")},
+               **{f"losses/{key}": row[key] for key in ("critic_loss", "q_bc_loss", "kl_loss", "mean_q")},
+               **{f"policy/{key}": row[key] for key in ("log_std", "abs_action")},
+               **{f"charts/{key}": row[key] for key in ("episodes", "env_steps")},
+               **{f"time/{key}": row[key] for key in ("rollout_s", "update_s", "eval_s")},
                "train/success_rate": row["train_success_rate"], "train/min_distance": row["train_min_distance"],
-               **{f"losses/{key}": means[key] for key in ("critic_loss", "q_bc_loss", "kl_loss")},
-               "losses/kl_estimate": means["kl"], "prior/kl_fraction": means["kl_fraction"],
-               "losses/mean_q": means["mean_q"], "policy/log_std": means["log_std"],
-               "policy/abs_action": means["abs_action"],
-               "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
-               "prior/rows_per_update": row["prior_rows"],
-               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
-               "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
-               "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}
+               "losses/kl_estimate": row["kl"], "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
+               "prior/kl_fraction": row["kl_fraction"], "prior/rows_per_update": row["prior_rows"],
+               "charts/SPS": int(state.env_steps / (time.time() - run.start_time))}
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
@@ -909,31 +840,26 @@ def log_epoch(run, writer, state, log, result, lengths, eval_s):
 
 
 def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
-    """Test episodes after an epoch (a GIF of the first with `--capture-video`); each figure averaged over all
-    workers."""
-    t0, frames = time.time(), [] if run.args.capture_video else None
+    """Test episodes after an epoch (a GIF of the first with `--capture-video`), each figure averaged over workers."""
+    t0, gif = time.time(), os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif")
     result, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng, run.device,
-                                      frames)
-    result = {key: mean_over_ranks(value) for key, value in result.items()}
-    if frames:
-        imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=50, loop=0)
-    return result, lengths, time.time() - t0
+                                      gif if run.args.capture_video else None)
+    return {key: mean_over_ranks(value) for key, value in result.items()}, lengths, time.time() - t0
 
 
 def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device):
     """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
     for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
         module.load_state_dict(ckpt[name])
-    writer, frames, step = SummaryWriter(run_dir), [] if args.capture_video else None, ckpt.get("epoch", 0)
-    result, _ = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+    gif = os.path.join(run_dir, "videos", "evaluation.gif") if args.capture_video else None
+    result, _ = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, gif)
+    writer = SummaryWriter(run_dir)
     for key, value in result.items():
-        writer.add_scalar(f"eval/{key}", value, step)
+        writer.add_scalar(f"eval/{key}", value, ckpt.get("epoch", 0))
     with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
         f.write("model,maze,T,n_test_rollouts,env_action_noise,success_rate,final_distance,min_distance\n"
                 f"{args.evaluate},{args.maze},{T},{args.n_test_rollouts},{args.env_action_noise},"
                 f"{result['success_rate']},{result['final_distance']},{result['min_distance']}\n")
-    if frames:
-        imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=50, loop=0)
     print(f"evaluate {args.evaluate}: success_rate {result['success_rate']:.3f}, final distance "
           f"{result['final_distance']:.2f}, closest {result['min_distance']:.2f} over {args.n_test_rollouts} "
           f"test episodes on AntMaze_{args.maze} (written to {run_dir})")
@@ -944,7 +870,6 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
 def prepare(args):
     """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the
     saved maze, T, observation, radius and width), join torchrun's group, name the run and make its folder."""
-    args.maze = resolve_maze(args.maze)
     validate_args(args)
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
@@ -958,14 +883,12 @@ def prepare(args):
         for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "hidden_dim"):
             setattr(args, key, ckpt["args"][key])
     check_buffer_size(args, args.max_episode_steps or EPISODE_STEPS[args.maze])  # before the run's folder
-    env_name = f"AntMaze_{args.maze}"
-    return (args, ckpt, rank, world_size, *make_run_dir(args, ckpt, rank, env_name))
+    return (args, ckpt, rank, world_size, *make_run_dir(args, ckpt, rank, f"AntMaze_{args.maze}"))
 
 
 def validate_args(args):
     """Reject bad settings before any work: every message says what is wrong and what is right."""
-    if args.maze not in MAZES:
-        fail(f"--maze {args.maze!r} is not a known maze. Valid mazes: {', '.join(MAZES)}.")
+    args.maze = resolve_maze(args.maze)  # the canonical name, or exit listing the valid ones
     checks = [(("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size", "buffer_size",
                 "hidden_dim", "n_test_rollouts", "prior_chunk_rows", "n_subgoals"), lambda v: v > 0,
                "must be a positive integer"),
@@ -1202,14 +1125,13 @@ def init_distributed(args):
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
-    gpus = torch.cuda.device_count()
-    backend = args.dist_backend
+    gpus, backend = torch.cuda.device_count(), args.dist_backend
     if backend == "auto":
         backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
+    if backend == "nccl" and gpus <= local_rank:
+        fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+             f"worker (use --dist-backend gloo).")
     if backend == "nccl":
-        if gpus <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
-                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
@@ -1238,15 +1160,29 @@ def init_distributed(args):
     return rank, world_size
 
 
-def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
-    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
-
-
 def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
+    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
+
+
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
+
+
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
+
+
+def mean_over_ranks(value):
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
+
+
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back; plain run: nothing
+    if not distributed() or not tensors:
+        return
     flat = torch.cat([t.detach().flatten() for t in tensors])
     flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
     op(flat)
@@ -1255,26 +1191,12 @@ def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the
             t.copy_(value.view_as(t))
 
 
-def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
-    if distributed():
-        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
-
-
-def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
-    if distributed():
-        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
-
-
 def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
     parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
     flat_collective(parts, dist.all_reduce)
     return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
-
-
-def mean_over_ranks(value):
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
 def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
@@ -1294,11 +1216,10 @@ def gather_rank_states(state):  # rank 0 gets every other rank's own state in ra
 
 def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
     if distributed():
-        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
-        high = low.clone()
-        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
-        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
-        if differ := int((low != high).sum()):
+        flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        low, minus_high = flat.clone(), -flat  # the minimum of -x is minus the maximum: one collective for both
+        flat_collective([low, minus_high], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        if differ := int((low != -minus_high).sum()):
             fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
                  f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 

@@ -1,29 +1,17 @@
 # DDPG + HER (Andrychowicz et al. 2017; Plappert et al. 2018), a GCQS paper baseline, in one file. Docs: README.md
 """DDPG + HER on goal-conditioned Fetch / Hand tasks (gymnasium-robotics), the twin of gcqs.py.
 
-Reading order: Args, env, normaliser, replay buffer and `future` relabeller, deterministic actor
-and critic, one DDPG update, rollouts, `main` (the training loop). Below the banner "Running it"
-sit checkpoints, many workers and input checks. A comment "# Shared by a.py, b.py" heads pieces
-that those scripts carry identically (tests/test_shared_pieces.py).
+Reading order: Args, env, normaliser, replay buffer and `future` relabeller, deterministic actor and critic, one
+DDPG update, rollouts, `main` (the training loop). Below the banner "Running it" sit checkpoints, many workers and
+input checks. "# Shared by a.py, b.py" heads pieces those scripts carry identically (tests/test_shared_pieces.py).
+The algorithm is OpenAI baselines' `her`; `--relabel-ratio 0` is the paper's plain DDPG baseline.
 
-The algorithm, as OpenAI baselines' `her` (and the metric-residual-network code the GCQS paper
-used for its baselines): pi(s, g) = max_a * tanh(MLP 3x256), Q(s, g, a / max_a) an MLP 3x256;
-y = clip(r + gamma * Q'(s', pi'(s', g'), g'), -1/(1-gamma), 0), critic loss mean((Q - y)^2), actor
-loss -mean Q(s, pi(s, g'), g') + action_l2 * mean((pi / max_a)^2); both losses at the same
-parameters, then one Adam step of each (gcqs.py and CleanRL's DDPG step the critic first); a Polyak
-step of both targets after each block; exploration: Gaussian noise (std noise_eps * max_a, clipped),
-then with probability random_eps a uniform random action; test episodes use pi(s, g) without noise.
-`--relabel-ratio 0` relabels no goal: the paper's plain DDPG baseline.
-
-Where this script differs from the reference code:
+Where this script differs from the reference code (docs/results-fetchpush.md, "The baselines"):
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
-- The metric-residual-network code multiplies both losses by `loss_scale` 20 (which Adam all but
-  cancels) and uses polyak 0.9; here there is no loss scale and polyak is Table 1's 0.95.
-- Updates per cycle are the flag `--n-update-blocks` (as in gcqs.py): the code the GCQS paper builds
-  on repeats the block of `n_batches` updates 13 times per cycle on a GPU for Fetch, once on a CPU
-  (baselines: once).
-- Table 1 lists 5000 warm-up steps; the reference code has none, nor does this script.
-- PyTorch's default initialisation (as the metric-residual-network code); baselines uses Glorot.
+- No `loss_scale` 20 (the metric-residual-network code's), and polyak is Table 1's 0.95, not its 0.9.
+- Updates per cycle are `--n-update-blocks` blocks of `n_batches` (the reference: 13 on a GPU for Fetch).
+- No warm-up steps: Table 1 lists 5000, the reference code has none.
+- PyTorch's default initialisation (as the metric-residual-network code; baselines uses Glorot).
 - `--env-action-noise` (the GCQS paper's D.4 noisy-actuator test) is not in the reference code.
 """
 import csv
@@ -65,8 +53,7 @@ class Args:
     cuda: bool = False
     """if toggled, run the networks on the GPU when one is present"""
     capture_video: bool = False
-    """if toggled, save a GIF of the first test episode of each epoch to `runs/{run_name}/videos/`
-    (headless: MUJOCO_GL=egl unless MUJOCO_GL is set)"""
+    """if toggled, a GIF of each epoch's first test episode in `runs/{run_name}/videos/` (MUJOCO_GL=egl unless set)"""
 
     env_id: str = "FetchPush-v4"
     """the id of the environment (`FetchPush-v2`/`-v3` are accepted as aliases of `-v4`)"""
@@ -75,8 +62,7 @@ class Args:
     n_cycles: int = 50
     """collect/update cycles per epoch"""
     num_envs: int = 20
-    """episodes collected per cycle, in parallel envs (20: the paper's 1000 per epoch; per worker under
-    torchrun, Table 1's 16 x 2 rollouts: docs/torchrun.md)"""
+    """episodes per cycle, in parallel envs (20: the paper's 1000 per epoch; per torchrun worker: docs/torchrun.md)"""
     n_batches: int = 40
     """gradient updates in one block; the target networks take a Polyak step after each block"""
     n_update_blocks: int = 1
@@ -96,8 +82,7 @@ class Args:
     hidden_dim: int = 256
     """width of the 3 hidden layers of actor and critic"""
     relabel_ratio: float = 0.8
-    """probability that a sampled transition's goal is relabelled with a future achieved goal
-    (0: plain DDPG, the paper's baseline without HER)"""
+    """probability of relabelling a sampled goal with a future achieved goal (0: plain DDPG, the paper's baseline)"""
     random_eps: float = 0.3
     """probability of a uniform random action during collection"""
     noise_eps: float = 0.2
@@ -105,8 +90,7 @@ class Args:
     action_l2: float = 1.0
     """weight of the action penalty mean((pi / max_a)^2) in the actor loss (Table 1)"""
     env_action_noise: float = 0.0
-    """std of Gaussian noise (times max action) on every executed action, training and test; the
-    buffer stores the chosen action (GCQS paper, D.4)"""
+    """std of Gaussian noise (x max action) on executed actions, train and test; the buffer keeps the chosen a (D.4)"""
     n_test_rollouts: int = 100
     """deterministic test episodes after each epoch"""
     save_model: bool = True
@@ -127,20 +111,15 @@ class Args:
 # Environments
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py
 def make_env(env_id, render=False):
-    def thunk():
-        return gym.make(env_id, render_mode="rgb_array" if render else None)
-
-    return thunk
+    return lambda: gym.make(env_id, render_mode="rgb_array" if render else None)
 
 
 def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
     """`n` envs stepped in lockstep; no autoreset, so every episode is exactly T steps. Env seeds
     come from SeedSequence([seed, stream, rank]): no two seeds, streams (0 train, 1 test) or
     torchrun ranks share one. Rank 0 (and a plain run) uses SeedSequence([seed, stream])."""
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(env_id, render_first and i == 0) for i in range(n)],
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
+    envs = gym.vector.SyncVectorEnv([make_env(env_id, render_first and i == 0) for i in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     key = [seed, stream, rank] if rank > 0 else [seed, stream]
     envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
@@ -199,12 +178,8 @@ class ReplayBuffer:
 
     def __init__(self, buffer_size, T, obs_dim, goal_dim, act_dim):
         self.capacity, self.T = buffer_size // T, T
-        self.data = {
-            "obs": np.zeros((self.capacity, T + 1, obs_dim), np.float32),
-            "ag": np.zeros((self.capacity, T + 1, goal_dim), np.float32),
-            "g": np.zeros((self.capacity, T, goal_dim), np.float32),
-            "actions": np.zeros((self.capacity, T, act_dim), np.float32),
-        }
+        shapes = {"obs": (T + 1, obs_dim), "ag": (T + 1, goal_dim), "g": (T, goal_dim), "actions": (T, act_dim)}
+        self.data = {key: np.zeros((self.capacity, *shape), np.float32) for key, shape in shapes.items()}
         self.ptr, self.size = 0, 0
 
     def store(self, episodes):
@@ -248,31 +223,18 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
 
 # This file's own
 def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
-    """HER's minibatch: transitions relabelled with future achieved goals, as normalised tensors;
-    also the raw sample (its relabel offsets are logged)."""
+    """HER's minibatch, relabelled with future achieved goals, as normalised tensors; also the raw sample."""
     sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
-    batch = {
-        "obs": obs_norm.normalize(sample["obs"]),
-        "obs_next": obs_norm.normalize(sample["obs_next"]),
-        "goal": goal_norm.normalize(sample["goal"]),
-        "action": sample["action"],
-        "reward": sample["reward"],
-    }
+    batch = {"obs": obs_norm.normalize(sample["obs"]), "obs_next": obs_norm.normalize(sample["obs_next"]),
+             "goal": goal_norm.normalize(sample["goal"]), "action": sample["action"], "reward": sample["reward"]}
     return {key: torch.as_tensor(value, device=device) for key, value in batch.items()}, sample
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks
-def mlp(in_dim, out_dim, hidden_dim):
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden_dim),
-        nn.ReLU(),
-        nn.Linear(hidden_dim, hidden_dim),
-        nn.ReLU(),
-        nn.Linear(hidden_dim, hidden_dim),
-        nn.ReLU(),
-        nn.Linear(hidden_dim, out_dim),
-    )
+def mlp(in_dim, out_dim, hidden_dim):  # 3 hidden ReLU layers
+    return nn.Sequential(nn.Linear(in_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                         nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, out_dim))
 
 
 class Actor(nn.Module):
@@ -307,8 +269,7 @@ def soft_update(target, online, polyak):
 # ---------------------------------------------------------------------------------------------
 # One DDPG update on a relabelled minibatch
 def update(batch, actor, actor_target, critic, critic_target, actor_optimizer, critic_optimizer, args):
-    """batch: normalised tensors obs, obs_next, goal (relabelled g'), action, reward. Both losses are
-    taken at the same parameters, then both optimisers step (as the reference code)."""
+    """batch: normalised obs, obs_next, goal g', action, reward. Both losses at the same parameters, then both step."""
     x = torch.cat([batch["obs"], batch["goal"]], -1)
     x_next = torch.cat([batch["obs_next"], batch["goal"]], -1)
 
@@ -334,13 +295,6 @@ def update(batch, actor, actor_target, critic, critic_target, actor_optimizer, c
 
 # ---------------------------------------------------------------------------------------------
 # Rollouts
-def policy_action(actor, obs_norm, goal_norm, obs, goal, device):
-    """One forward pass over all envs: pi(s, g) in [-1, 1]."""
-    x = np.concatenate([obs_norm.normalize(obs), goal_norm.normalize(goal)], -1)
-    with torch.no_grad():
-        return actor(torch.as_tensor(x, device=device)).cpu().numpy()
-
-
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py, antmaze_gcqs.py
 def explore_action(a, noise_eps, random_eps, rng):
     """Gaussian noise (std noise_eps, clipped to [-1, 1]), then with probability random_eps per env
@@ -352,15 +306,16 @@ def explore_action(a, noise_eps, random_eps, rng):
 
 # This file's own
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, frames=None):
-    """Run one T-step episode in each env (reset samples g ~ p(g)). Returns the episodes, success
-    at the last step, and the first step of success (-1: none)."""
+    """One T-step episode per env (reset samples g ~ p(g)): episodes, last-step success, first success step or -1."""
     n, max_action = envs.num_envs, envs.single_action_space.high
     ob, _ = envs.reset()
     obs, ag, g, actions = [ob["observation"]], [ob["achieved_goal"]], [], []
     first_success = np.full(n, -1)
     for t in range(T):
         g.append(ob["desired_goal"])
-        a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device)
+        x = np.concatenate([obs_norm.normalize(ob["observation"]), goal_norm.normalize(ob["desired_goal"])], -1)
+        with torch.no_grad():  # one forward pass over all envs: pi(s, g) in [-1, 1]
+            a = actor(torch.as_tensor(x, device=device)).cpu().numpy()
         if explore:
             a = explore_action(a, args.noise_eps, args.random_eps, rng)
         executed = a
@@ -442,7 +397,7 @@ def main(args):
             t0 = time.time()
             episodes, success, _ = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
             buffer.store(episodes)
-            log.add_episodes(success)
+            log.train_successes.extend(success)
             state.episodes += args.num_envs * world_size  # every worker collected as many
             state.env_steps += args.num_envs * T * world_size
             # normalisers from a relabelled sample of the new episodes
@@ -469,7 +424,7 @@ def main(args):
         state.updates += log.n_updates
 
         # test episodes with the deterministic policy, then the epoch's log and checkpoint
-        success_rate, lengths, eval_s = run_evaluation(run, epoch, T, actor, obs_norm, goal_norm)
+        success_rate, lengths, eval_s = run_evaluation(run, f"epoch_{epoch + 1}.gif", T, actor, obs_norm, goal_norm)
         state.epoch = epoch + 1
         log_epoch(run, writer, state, log, success_rate, lengths, eval_s)
         save_checkpoint(run, state, success_rate)
@@ -491,9 +446,6 @@ class EpochLog:
         self.offset_counts = np.zeros(T + 1, np.int64)
         self.rollout_s = self.update_s = 0.0
         self.start_step, self.start_time = state.env_steps, time.time()
-
-    def add_episodes(self, success):
-        self.train_successes.extend(success)
 
     def add_update(self, losses, sample):
         for key, value in losses.items():
@@ -528,13 +480,13 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
                   f"update {log.update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
 
 
-def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
-    """Test episodes after an epoch (a GIF of the first with `--capture-video`); success over all workers."""
+def run_evaluation(run, gif, T, actor, obs_norm, goal_norm):
+    """Test episodes (the first filmed to videos/`gif` with `--capture-video`); success over all workers."""
     t0, frames = time.time(), [] if run.args.capture_video else None
     success_rate, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng,
                                             run.device, frames)
     if frames:
-        imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=40, loop=0)
+        imageio.mimsave(os.path.join(run.run_dir, "videos", gif), frames, duration=40, loop=0)
     return mean_over_ranks(success_rate), lengths, time.time() - t0
 
 
@@ -542,16 +494,15 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
     """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
     for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
         module.load_state_dict(ckpt[name])
-    writer, frames, step = SummaryWriter(run_dir), [] if args.capture_video else None, ckpt.get("epoch", 0)
-    success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+    run = SimpleNamespace(args=args, run_dir=run_dir, eval_envs=eval_envs, rng=rng, device=device)
+    success_rate, lengths, _ = run_evaluation(run, "evaluation.gif", T, actor, obs_norm, goal_norm)
+    writer, step = SummaryWriter(run_dir), ckpt.get("epoch", 0)
     writer.add_scalar("eval/success_rate", success_rate, step)
     if len(lengths):
         writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
     with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
         f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
                 f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
-    if frames:
-        imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=40, loop=0)
     print(f"evaluate {args.evaluate}: success_rate {success_rate:.3f} over {args.n_test_rollouts} "
           f"test episodes on {args.env_id} (written to {run_dir})")
     writer.close()
@@ -559,8 +510,7 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
 
 
 def prepare(args):
-    """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the
-    saved env and width), join torchrun's group, name the run and make its folder."""
+    """Input checks, the settings (--resume's; --evaluate's env and width), torchrun's group, the run folder."""
     validate_args(args)
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
@@ -618,8 +568,8 @@ def check_env_id(env_id):
         fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
     space, keys = env.observation_space, {"observation", "achieved_goal", "desired_goal"}
     env.close()
-    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(env.unwrapped,
-                                                                                            "compute_reward"):
+    dict_space = isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)
+    if not (dict_space and hasattr(env.unwrapped, "compute_reward")):
         fail(f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
              f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3).")
 
@@ -843,14 +793,13 @@ def init_distributed(args):
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
-    gpus = torch.cuda.device_count()
-    backend = args.dist_backend
+    gpus, backend = torch.cuda.device_count(), args.dist_backend
     if backend == "auto":
         backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
+    if backend == "nccl" and gpus <= local_rank:
+        fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+             f"worker (use --dist-backend gloo).")
     if backend == "nccl":
-        if gpus <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
-                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
@@ -879,15 +828,29 @@ def init_distributed(args):
     return rank, world_size
 
 
-def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
-    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
-
-
 def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
+    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
+
+
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
+
+
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
+
+
+def mean_over_ranks(value):
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
+
+
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back; plain run: nothing
+    if not distributed() or not tensors:
+        return
     flat = torch.cat([t.detach().flatten() for t in tensors])
     flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
     op(flat)
@@ -896,26 +859,12 @@ def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the
             t.copy_(value.view_as(t))
 
 
-def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
-    if distributed():
-        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
-
-
-def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
-    if distributed():
-        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
-
-
 def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
     parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
     flat_collective(parts, dist.all_reduce)
     return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
-
-
-def mean_over_ranks(value):
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
 def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
@@ -935,11 +884,10 @@ def gather_rank_states(state):  # rank 0 gets every other rank's own state in ra
 
 def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
     if distributed():
-        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
-        high = low.clone()
-        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
-        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
-        if differ := int((low != high).sum()):
+        flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        low, minus_high = flat.clone(), -flat  # the minimum of -x is minus the maximum: one collective for both
+        flat_collective([low, minus_high], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        if differ := int((low != -minus_high).sum()):
             fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
                  f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 

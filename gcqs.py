@@ -1,40 +1,20 @@
 # GCQS (Goal-Conditioned RL with Q-BC and Subgoals), Algorithm 1 of the paper, in one file. Docs: README.md
 """GCQS on goal-conditioned Fetch / Hand tasks (gymnasium-robotics).
 
-Reading order: Args, env, normaliser, replay buffer and `future` relabeller, subgoals (Eq. 14),
-actor and twin-Q critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14).
-Below the banner "Running it" sit checkpoints, many workers and input checks. A comment
-"# Shared by a.py, b.py" heads pieces that those scripts carry identically (tests/test_shared_pieces.py).
+Reading order: Args, env, normaliser, replay buffer and `future` relabeller, subgoals (Eq. 14), actor and twin-Q
+critic, one update (Algorithm 1, lines 9-13), rollouts, `main` (lines 1-14); below the banner "Running it": checkpoints,
+many workers, input checks. "# Shared by a.py, b.py" heads a piece those scripts share (tests/test_shared_pieces.py).
 
-Where this script differs from the paper's text or its public code (README, "gcqs.py against
-Algorithm 1"):
-- Eq. (12) writes the BC term as log pi(a|s,g'); here it is mean((tanh(mu) - a)^2), the
-  fixed-variance Gaussian log-likelihood of the buffer action, weighted by `bc_coef`. The public
-  code takes the squared error of a sampled action a~ instead (`--bc-action sample`), which drives
-  the policy's sigma to 0 and with it lets the KL of Eq. (15) pin the policy to the prior
-  (docs/results-fetchpush.md).
-- The public code feeds the raw (un-normalised) desired goal and subgoals to the networks in the
-  subgoal step (Eqs. 14-15) while every other input is normalised. Here they are normalised too;
-  `--step2-raw-goals` restores the public code's inputs.
-- Which achieved goals are the subgoals of Eq. (14), `--subgoals`: the public code takes all of
-  the episode's ag[0..T] (`all`); the paper describes "longer achieved goals" further along the
-  trajectory than s, i.e. ag[t+1..T] for the sample at time t (`future`); `ahead` also drops those
-  that ag[t] already reaches (the env's compute_reward), and a sample left with none has no KL
-  term. In FetchPush most of ag[0..T] is the block's resting place, a goal s already holds.
-- The public code evaluates with a sampled action; here test episodes use the mean action
-  tanh(mu) unless `--eval-stochastic`.
-- The public code repeats the block of `n_batches` updates 13 times per cycle on a GPU and once on
-  a CPU. Here that is the explicit flag `--n-update-blocks` (13 reproduces the paper's curves).
-- Table 1 lists 5000 warm-up steps; the single-process code the paper builds on has none, nor
-  does this script.
+Deviations from the paper and its public code, one line each (detail: README, "gcqs.py against Algorithm 1"):
+- Eq. (12)'s BC term is mean((tanh(mu) - a)^2); the public code's sampled action is `--bc-action sample`.
+- Step 2 (Eqs. 14-15) normalises g and the subgoals; the public code feeds them raw (`--step2-raw-goals`).
+- The subgoals of Eq. (14) are all of ag[0..T] as in the public code, or later ones (`--subgoals future/ahead`).
+- Test episodes use the mean action tanh(mu); the public code samples (`--eval-stochastic`).
+- The public code's 13 update blocks per cycle on a GPU (1 on a CPU) are the flag `--n-update-blocks`.
+- No warm-up steps (Table 1: 5000; the single-process code the paper builds on has none).
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
-- The prior of Eq. (14) is computed in a fast form that approximates it: achieved goals of one
-  episode that agree within `--subgoal-merge-tol` are one mixture component weighted by its count
-  (a resting object gives a handful of components instead of T+1; bit-identical goals merge
-  exactly), the target actor runs only on those rows, in cache-sized chunks, in bfloat16 where
-  the hardware has it (`--prior-dtype`). The plain form is beside it and in the tests.
-- Neither actor loss has DDPG's action L2 penalty (the public code has none), so there is no
-  `--action-l2` flag here; `ddpg_her.py` has one.
+- Eq. (14) in a fast form: subgoals within `--subgoal-merge-tol` merged, chunked, `--prior-dtype` (docs/speed.md).
+- Neither actor loss has an action L2 penalty (nor has the public code); `ddpg_her.py` has `--action-l2`.
 """
 import csv
 import difflib
@@ -111,21 +91,18 @@ class Args:
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
-    """the action Eq. (12)'s BC term compares with the buffer's: tanh(mu), or a sample as the public
-    code (which drives sigma to 0; docs/results-fetchpush.md)"""
+    """the action Eq. (12)'s BC term compares with the buffer's: tanh(mu), or a sample (public code; README)"""
     step2_raw_goals: bool = False
     """feed g and the subgoals un-normalised to step 2 (Eqs. 14-15), as the public code does"""
     subgoals: Literal["all", "future", "ahead"] = "all"
-    """the subgoals of Eq. (14) for a sample at time t: all: ag[0..T] (public code); future: ag[t+1..T];
-    ahead: future less those ag[t] already reaches (module docstring)"""
+    """Eq. (14)'s subgoals at time t: all: ag[0..T] (public code); future: ag[t+1..T]; ahead: future less those
+    ag[t] already reaches (README)"""
     subgoal_fraction: float = 1.0
     """fraction of the allowed achieved goals (`--subgoals`) used as subgoals in the prior, Eq. (14) (D.1)"""
     subgoal_merge_tol: float = 1e-6
-    """achieved goals of one episode within this max-abs distance (raw units) are one component of
-    the prior (1e-6 m: float32 jitter of a resting object); 0: bit-identical goals only"""
+    """achieved goals of one episode within this max-abs distance (raw units) are one prior component (docs/speed.md)"""
     prior_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
-    """dtype of the prior's target-actor forward, Eq. (14); auto: bfloat16 where the CPU / GPU has it
-    natively, float32 elsewhere (docs/speed.md)"""
+    """dtype of the prior's target-actor forward, Eq. (14); auto: bfloat16 where native, else float32 (docs/speed.md)"""
     prior_chunk_rows: int = 4096
     """rows per chunk of the prior's forward (cache-sized chunks are faster: docs/speed.md)"""
     random_eps: float = 0.3
@@ -156,20 +133,15 @@ class Args:
 # Environments
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py
 def make_env(env_id, render=False):
-    def thunk():
-        return gym.make(env_id, render_mode="rgb_array" if render else None)
-
-    return thunk
+    return lambda: gym.make(env_id, render_mode="rgb_array" if render else None)
 
 
 def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
     """`n` envs stepped in lockstep; no autoreset, so every episode is exactly T steps. Env seeds
     come from SeedSequence([seed, stream, rank]): no two seeds, streams (0 train, 1 test) or
     torchrun ranks share one. Rank 0 (and a plain run) uses SeedSequence([seed, stream])."""
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(env_id, render_first and i == 0) for i in range(n)],
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
+    envs = gym.vector.SyncVectorEnv([make_env(env_id, render_first and i == 0) for i in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     key = [seed, stream, rank] if rank > 0 else [seed, stream]
     envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
@@ -348,15 +320,12 @@ def sample_subgoals(allowed, fraction, rng):
     if np.all(K == n_allowed):
         return times
     keys = np.where(allowed, rng.random((B, n)), 2.0)  # not allowed: sorted last, never drawn
-    order = np.argsort(keys, axis=1)
-    rank = np.empty_like(order)
-    np.put_along_axis(rank, order, np.arange(n)[None], axis=1)
+    rank = np.argsort(np.argsort(keys, axis=1), axis=1)  # each time index's place in a random order
     return np.where(rank < K[:, None], times, -1)
 
 
 def step2_goal_input(goals, goal_norm, raw):
-    """The desired goals and subgoals as step 2 (Eqs. 14-15) feeds them to the networks:
-    normalised like every other input, or raw with `--step2-raw-goals` (the public code)."""
+    """g or the subgoals as step 2 (Eqs. 14-15) feeds them: normalised, or raw (`--step2-raw-goals`, public code)."""
     return goals if raw else goal_norm.normalize(goals)
 
 
@@ -368,22 +337,13 @@ def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
     times = sample_subgoals(allowed, args.subgoal_fraction, rng)  # draw the fraction, then merge
     names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = distinct_subgoals(names)
-    batch = {
-        "obs": obs_norm.normalize(sample["obs"]),
-        "obs_next": obs_norm.normalize(sample["obs_next"]),
-        "goal": goal_norm.normalize(sample["goal"]),
-        "desired_goal": step2_goal_input(sample["desired_goal"], goal_norm, args.step2_raw_goals),
-        "action": sample["action"],
-        "reward": sample["reward"],
-    }
-    batch = {key: torch.as_tensor(value, device=device) for key, value in batch.items()}
+    batch = {"obs": obs_norm.normalize(sample["obs"]), "obs_next": obs_norm.normalize(sample["obs_next"]),
+             "goal": goal_norm.normalize(sample["goal"]), "action": sample["action"], "reward": sample["reward"],
+             "desired_goal": step2_goal_input(sample["desired_goal"], goal_norm, args.step2_raw_goals)}
     subgoal = data["ag"][sample["ep"][row_sample], row_t]
-    subgoals = {
-        "row_sample": torch.as_tensor(row_sample, device=device),
-        "subgoal": torch.as_tensor(step2_goal_input(subgoal, goal_norm, args.step2_raw_goals), device=device),
-        "log_weight": torch.as_tensor(row_log_weight, device=device),
-        "has_prior": torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0, device=device),
-    }
+    subgoals = {"row_sample": row_sample, "subgoal": step2_goal_input(subgoal, goal_norm, args.step2_raw_goals),
+                "log_weight": row_log_weight, "has_prior": np.bincount(row_sample, minlength=args.batch_size) > 0}
+    batch, subgoals = ({k: torch.as_tensor(v, device=device) for k, v in part.items()} for part in (batch, subgoals))
     return batch, subgoals, sample
 
 
@@ -398,14 +358,9 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim, goal_dim, act_dim, hidden_dim=256):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim + goal_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim + goal_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
         self.mu = nn.Linear(hidden_dim, act_dim)
         self.log_std = nn.Linear(hidden_dim, act_dim)
 
@@ -433,15 +388,10 @@ class Critic(nn.Module):
     def __init__(self, obs_dim, goal_dim, act_dim, hidden_dim=256, n_heads=2):
         super().__init__()
         self.n_heads = n_heads
-        self.net = nn.Sequential(
-            EnsembleLinear(n_heads, obs_dim + goal_dim + act_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, hidden_dim),
-            nn.ReLU(),
-            EnsembleLinear(n_heads, hidden_dim, 1),
-        )
+        self.net = nn.Sequential(EnsembleLinear(n_heads, obs_dim + goal_dim + act_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, hidden_dim), nn.ReLU(),
+                                 EnsembleLinear(n_heads, hidden_dim, 1))
 
     def forward(self, x, a):
         xa = torch.cat([x, a], -1)
@@ -493,11 +443,9 @@ def resolve_prior_dtype(name, device):
     """`--prior-dtype auto`: bfloat16 where torch reports native bf16 support, float32 elsewhere."""
     if name != "auto":
         return getattr(torch, name)
-    if device.type == "cuda":
-        native = torch.cuda.is_bf16_supported()
-    else:
-        native = any(getattr(torch.cpu, check, lambda: False)()
-                     for check in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    native = torch.cuda.is_bf16_supported() if device.type == "cuda" else any(
+        getattr(torch.cpu, check, lambda: False)() for check in checks)
     return torch.bfloat16 if native else torch.float32
 
 
@@ -589,12 +537,9 @@ def explore_action(a, noise_eps, random_eps, rng):
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, frames=None):
     """Run one T-step episode in each env (Algorithm 1, lines 4-5: reset samples g ~ p(g)).
     Returns the episodes, success at the last step, and the first step of success (-1: none)."""
-    n, max_action = envs.num_envs, envs.single_action_space.high
     ob, _ = envs.reset()
-    obs, ag, g, actions = [ob["observation"]], [ob["achieved_goal"]], [], []
-    first_success = np.full(n, -1)
+    steps, actions, first_success = [ob], [], np.full(envs.num_envs, -1)  # steps: the T+1 observations
     for t in range(T):
-        g.append(ob["desired_goal"])
         a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device,
                           deterministic=not explore and not args.eval_stochastic)
         if explore:
@@ -602,13 +547,15 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, fra
         executed = a
         if args.env_action_noise > 0:  # D.4: noisy actuators
             executed = np.clip(a + args.env_action_noise * rng.standard_normal(a.shape), -1.0, 1.0)
-        ob, _, _, _, info = envs.step(executed * max_action)
+        ob, _, _, _, info = envs.step(executed * envs.single_action_space.high)
         if frames is not None:
             frames.append(envs.envs[0].render())
         success = np.asarray(info["is_success"], dtype=bool)
         first_success[(first_success < 0) & success] = t + 1
-        obs.append(ob["observation"]), ag.append(ob["achieved_goal"]), actions.append(a)
-    episodes = {"obs": np.stack(obs, 1), "ag": np.stack(ag, 1), "g": np.stack(g, 1),
+        steps.append(ob)
+        actions.append(a)
+    stacked = {key: np.stack([o[key] for o in steps], 1) for key in ob}  # (n, T+1, dim) each
+    episodes = {"obs": stacked["observation"], "ag": stacked["achieved_goal"], "g": stacked["desired_goal"][:, :T],
                 "actions": np.stack(actions, 1).astype(np.float32)}
     return episodes, success.astype(np.float64), first_success
 
@@ -621,8 +568,7 @@ def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, fram
         frames = None  # only the first batch of episodes is filmed
         successes.extend(success)
         lengths.extend(first)
-    successes = np.array(successes[: args.n_test_rollouts])
-    lengths = np.array(lengths[: args.n_test_rollouts])
+    successes, lengths = (np.array(x[: args.n_test_rollouts]) for x in (successes, lengths))
     return float(successes.mean()), lengths[(successes > 0) & (lengths > 0)]
 
 
@@ -640,8 +586,7 @@ def main(args):
     prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
 
     eval_envs = make_vec_env(args.env_id, min(args.n_test_rollouts, 20), args.seed, 1, args.capture_video, rank)
-    T = eval_envs.envs[0].spec.max_episode_steps
-    compute_reward = eval_envs.envs[0].unwrapped.compute_reward
+    T, compute_reward = eval_envs.envs[0].spec.max_episode_steps, eval_envs.envs[0].unwrapped.compute_reward
     space = eval_envs.single_observation_space
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     act_dim = eval_envs.single_action_space.shape[0]
@@ -692,8 +637,7 @@ def main(args):
             t0 = time.time()
             for block in range(args.n_update_blocks):
                 for _ in range(args.n_batches):
-                    # Algorithm 1, lines 7-8: a minibatch relabelled with future achieved goals, and
-                    # Eq. (14)'s subgoals (`--subgoals`): draw the fraction, then merge repeated ones
+                    # Algorithm 1, lines 7-8: a minibatch relabelled with future achieved goals, Eq. (14)'s subgoals
                     batch, subgoals, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm,
                                                          goal_norm, rng, device)
                     # Algorithm 1, lines 9-13
@@ -757,15 +701,12 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
            "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
     state.rows.append(row)
     scalars = {"eval/success_rate": success_rate, "train/success_rate": row["train_success_rate"],
-               **{f"losses/{key}": means[key] for key in ("critic_loss", "q_bc_loss", "kl_loss")},
-               "losses/kl_estimate": means["kl"], "prior/kl_fraction": means["kl_fraction"],
-               "losses/mean_q": means["mean_q"], "policy/log_std": means["log_std"],
-               "policy/abs_action": means["abs_action"],
-               "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
-               "prior/rows_per_update": row["prior_rows"],
-               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
-               "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
-               "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}
+               **{f"losses/{key}": means[key] for key in ("critic_loss", "q_bc_loss", "kl_loss", "mean_q")},
+               "losses/kl_estimate": means["kl"], **{f"policy/{key}": means[key] for key in ("log_std", "abs_action")},
+               "prior/kl_fraction": means["kl_fraction"], "prior/rows_per_update": row["prior_rows"],
+               "prior/distinct_subgoals_per_episode": row["distinct_subgoals"], "charts/episodes": state.episodes,
+               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/env_steps": state.env_steps,
+               **{f"time/{key}": row[key] for key in ("rollout_s", "update_s", "eval_s")}}
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
@@ -870,8 +811,8 @@ def check_env_id(env_id):
         fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
     space, keys = env.observation_space, {"observation", "achieved_goal", "desired_goal"}
     env.close()
-    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(env.unwrapped,
-                                                                                            "compute_reward"):
+    dict_space = isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)
+    if not (dict_space and hasattr(env.unwrapped, "compute_reward")):
         fail(f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
              f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3).")
 
@@ -1095,14 +1036,13 @@ def init_distributed(args):
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
-    gpus = torch.cuda.device_count()
-    backend = args.dist_backend
+    gpus, backend = torch.cuda.device_count(), args.dist_backend
     if backend == "auto":
         backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
+    if backend == "nccl" and gpus <= local_rank:
+        fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+             f"worker (use --dist-backend gloo).")
     if backend == "nccl":
-        if gpus <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
-                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
@@ -1131,15 +1071,29 @@ def init_distributed(args):
     return rank, world_size
 
 
-def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
-    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
-
-
 def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
+    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
+
+
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
+
+
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
+
+
+def mean_over_ranks(value):
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
+
+
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back; plain run: nothing
+    if not distributed() or not tensors:
+        return
     flat = torch.cat([t.detach().flatten() for t in tensors])
     flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
     op(flat)
@@ -1148,26 +1102,12 @@ def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the
             t.copy_(value.view_as(t))
 
 
-def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
-    if distributed():
-        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
-
-
-def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
-    if distributed():
-        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
-
-
 def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
     parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
     flat_collective(parts, dist.all_reduce)
     return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
-
-
-def mean_over_ranks(value):
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
 def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
@@ -1187,11 +1127,10 @@ def gather_rank_states(state):  # rank 0 gets every other rank's own state in ra
 
 def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
     if distributed():
-        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
-        high = low.clone()
-        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
-        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
-        if differ := int((low != high).sum()):
+        flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        low, minus_high = flat.clone(), -flat  # the minimum of -x is minus the maximum: one collective for both
+        flat_collective([low, minus_high], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        if differ := int((low != -minus_high).sum()):
             fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
                  f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 

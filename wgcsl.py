@@ -1,28 +1,19 @@
 # WGCSL (Weighted Goal-Conditioned Supervised Learning, Yang et al. 2022), online, in one file. Docs: README.md
 """WGCSL on goal-conditioned Fetch / Hand tasks (gymnasium-robotics), the GCQS paper's baseline.
 
-Reading order: Args, env and per-task defaults, normaliser, replay buffer, `future` relabeller and
-the critic's goals, the weights DRW x GEAW x BAW, actor and critic, one update, rollouts, `main`.
-Below the banner "Running it" sit checkpoints, many workers and input checks. A comment
-"# Shared by a.py, b.py" heads pieces that those scripts carry identically (tests/test_shared_pieces.py).
-
-The policy regresses onto buffer actions for hindsight goals g', each sample weighted by
-w = gamma^(i-t-1) * clip(exp(A(s, a, g')), 0, adv_clip) * baw(A); with `--no-discount-weight
---no-adv-weight --no-baw` every weight is 1 (GCSL). As in the public code (YangRui2015/wgcsl), rewards
-are shifted to 0 / 1 for the critic and the advantage (the TD target's clip keeps Q in [0, 1/(1-gamma)])
-and the squared error is averaged over the action dimensions. Where this script differs from that code:
-- The loop's settings are gcqs.py's (`n_cycles`, `num_envs`, `n_batches`, `n_update_blocks`, `gamma`
-  0.98, `n_test_rollouts`), not its per-task ones or gamma = 1 - 1/T. Its learning rates, polyak,
-  batch sizes and `baw_delta` are the defaults, except FetchPush: batch 1024 and 50 epochs, the
-  settings at which it was measured learning here (docs/results-fetchpush.md).
-- No 20 uniformly random episodes before training (`random_init`); gcqs.py has no warm-up either.
-- The normaliser floors the std at 0.01 (the baselines' value); the public WGCSL config uses 1e-4.
-- The critic is always trained (the public code skips it in the GCSL and discount-only modes, where
-  it has no effect on the policy), so its loss columns are filled.
-- The FIFO of advantages and the rising percentile are one object that the checkpoint saves (module
-  globals in the public code), so `--resume` continues them exactly.
-- Many workers run under torchrun (docs/torchrun.md) in place of the public code's MPI workers.
-- Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
+Reading order: Args, env and per-task defaults, normaliser, replay buffer, `future` relabeller and the critic's
+goals, the weights DRW x GEAW x BAW, actor and critic, one update, rollouts, `main`; below "Running it",
+checkpoints, many workers, input checks. "# Shared by a.py, b.py" heads pieces those scripts carry identically.
+The policy regresses onto buffer actions for hindsight goals g' with weight
+w = gamma^(i-t-1) * clip(exp(A(s, a, g')), 0, adv_clip) * baw(A); all three factors off is GCSL. As in the public
+code (YangRui2015/wgcsl), rewards are 0 / 1 and the squared error is averaged over action dimensions. Where this
+script differs from that code (detail: docs/results-fetchpush.md, "The baselines"):
+- gcqs.py's loop settings and gamma 0.98; WGCSL's other defaults, but batch 1024 and 50 epochs on FetchPush.
+- No 20 uniformly random episodes before training (`random_init`).
+- The normaliser floors the std at 0.01 (the baselines' value), not 1e-4.
+- The critic is trained in every mode, so its loss columns are always filled.
+- The advantage FIFO and the BAW percentile are saved in the checkpoint, so `--resume` continues them.
+- torchrun workers (docs/torchrun.md) in place of MPI; actions stored and fed to the networks in [-1, 1].
 """
 import csv
 import difflib
@@ -78,8 +69,7 @@ class Args:
     n_update_blocks: int = 1
     """blocks of `n_batches` updates per cycle (the GCQS paper's GPU runs: 13 for Fetch; README, "The update budget")"""
     batch_size: Optional[int] = None
-    """minibatch size of one update; None: 1024 for FetchPush, else WGCSL's 512 for FetchSlide,
-    FetchPickAndPlace and HandReach, 128 otherwise (docs/results-fetchpush.md; per worker under torchrun)"""
+    """minibatch size of one update, per worker; None: the task's (TASK_DEFAULTS; docs/results-fetchpush.md)"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (stored as whole episodes)"""
     gamma: float = 0.98
@@ -93,20 +83,17 @@ class Args:
     hidden_dim: int = 256
     """width of the 3 hidden layers of actor and critic"""
     relabel_ratio: float = 0.8
-    """probability that a critic sample keeps its relabelled future goal (else the episode's desired
-    goal); the policy's samples are all relabelled, as in the public code"""
+    """probability that a critic sample keeps its future goal (else the desired goal); policy samples all keep it"""
     discount_weight: bool = True
     """weight each policy sample by the discounted relabelling weight gamma^(i-t-1) (DRW)"""
     adv_weight: bool = True
     """weight each policy sample by clip(exp(A), 0, adv_clip) (GEAW)"""
     baw: bool = True
-    """weight each policy sample by 1 if its advantage is in the best (100 - p) % of the recent ones,
-    else 0.05 (BAW). `--no-discount-weight --no-adv-weight --no-baw` is GCSL"""
+    """weight by 1 if the advantage is in the best (100 - p) % of recent ones, else 0.05 (BAW); all three off: GCSL"""
     adv_clip: float = 10.0
     """upper clip of the exponential advantage weight"""
     baw_delta: Optional[float] = None
-    """rise of the BAW percentile p per policy update; None: WGCSL's per-task value, 0.15 for FetchReach,
-    0.01 for FetchPush, FetchSlide, FetchPickAndPlace and HandReach, 0.1 otherwise"""
+    """rise of the BAW percentile p per policy update; None: WGCSL's per-task value (TASK_DEFAULTS)"""
     baw_max: float = 80.0
     """the BAW percentile p stops rising at this value"""
     random_eps: float = 0.3
@@ -135,20 +122,15 @@ class Args:
 # Environments and WGCSL's per-task defaults
 # Shared by gcqs.py, ddpg_her.py, wgcsl.py
 def make_env(env_id, render=False):
-    def thunk():
-        return gym.make(env_id, render_mode="rgb_array" if render else None)
-
-    return thunk
+    return lambda: gym.make(env_id, render_mode="rgb_array" if render else None)
 
 
 def make_vec_env(env_id, n, seed, stream, render_first=False, rank=0):
     """`n` envs stepped in lockstep; no autoreset, so every episode is exactly T steps. Env seeds
     come from SeedSequence([seed, stream, rank]): no two seeds, streams (0 train, 1 test) or
     torchrun ranks share one. Rank 0 (and a plain run) uses SeedSequence([seed, stream])."""
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(env_id, render_first and i == 0) for i in range(n)],
-        autoreset_mode=gym.vector.AutoresetMode.DISABLED,
-    )
+    envs = gym.vector.SyncVectorEnv([make_env(env_id, render_first and i == 0) for i in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     key = [seed, stream, rank] if rank > 0 else [seed, stream]
     envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
     return envs
@@ -164,9 +146,7 @@ def set_env_rng_states(envs, states):
 
 
 # This file's own
-# Per-task (batch_size, baw_delta, n_epochs) for Args left at None: the public code's batch_size and
-# baw_delta, except FetchPush's batch 1024 (the public code: 512); 50 epochs for FetchPush, where 20
-# at one block do not learn (docs/results-fetchpush.md). Other tasks: the public code's fallback, 20.
+# (batch_size, baw_delta, n_epochs) for Args left at None: WGCSL's; FetchPush's as measured (docs/results-fetchpush.md)
 TASK_DEFAULTS = {"FetchReach": (128, 0.15, 20), "FetchPush": (1024, 0.01, 50), "FetchSlide": (512, 0.01, 20),
                  "FetchPickAndPlace": (512, 0.01, 20), "HandReach": (512, 0.01, 20)}
 FALLBACK_DEFAULTS = (128, 0.1, 20)
@@ -230,12 +210,8 @@ class ReplayBuffer:
 
     def __init__(self, buffer_size, T, obs_dim, goal_dim, act_dim):
         self.capacity, self.T = buffer_size // T, T
-        self.data = {
-            "obs": np.zeros((self.capacity, T + 1, obs_dim), np.float32),
-            "ag": np.zeros((self.capacity, T + 1, goal_dim), np.float32),
-            "g": np.zeros((self.capacity, T, goal_dim), np.float32),
-            "actions": np.zeros((self.capacity, T, act_dim), np.float32),
-        }
+        shapes = {"obs": (T + 1, obs_dim), "ag": (T + 1, goal_dim), "g": (T, goal_dim), "actions": (T, act_dim)}
+        self.data = {key: np.zeros((self.capacity, *shape), np.float32) for key, shape in shapes.items()}
         self.ptr, self.size = 0, 0
 
     def store(self, episodes):
@@ -279,17 +255,15 @@ def relabel_future(episodes, batch_size, relabel_ratio, compute_reward, rng):
 
 # This file's own
 def critic_goals(sample, relabel_ratio, compute_reward, rng):
-    """Goals of the critic's copy of a policy sample (whose goals are all relabelled): each keeps
-    its future goal g' with probability `relabel_ratio`, else goes back to the episode's desired
-    goal (the public code's keep_origin_rate 0.2). Rewards shifted to 0 / 1 (env reward + 1)."""
+    """The critic's copy of a policy sample keeps g' with probability `relabel_ratio`, else the desired goal
+    (the public code's keep_origin_rate 0.2); rewards shifted to 0 / 1 (env reward + 1)."""
     keep = rng.random(len(sample["goal"])) < relabel_ratio
     goal = np.where(keep[:, None], sample["goal"], sample["desired_goal"])
     return goal, compute_reward(sample["ag_next"], goal, {}).astype(np.float32) + 1.0
 
 
 def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
-    """A minibatch of normalised tensors: every policy sample relabelled with a future goal g' (reward
-    0 / 1), the critic's copy with `critic_goals`; also the raw sample (its relabel offsets are logged)."""
+    """Normalised tensors (policy samples all relabelled with g', the critic's copy by `critic_goals`), raw sample."""
     sample = relabel_future(data, args.batch_size, 1.0, compute_reward, rng)
     critic_goal, critic_reward = critic_goals(sample, args.relabel_ratio, compute_reward, rng)
     batch = {"obs": obs_norm.normalize(sample["obs"]), "obs_next": obs_norm.normalize(sample["obs_next"]),
@@ -306,10 +280,8 @@ BAW_LOW_WEIGHT = 0.05  # BAW weight of a sample below the percentile
 
 
 class AdvantageQueue:
-    """FIFO of the last `capacity` advantages and the BAW percentile p. Each policy update pushes
-    its batch's advantages, raises p by `delta` up to `max_percentile` and returns the p-th
-    percentile of the FIFO (linear interpolation). As in the public code, p starts at 0 and is
-    raised before use, so update k uses p = min(k * delta, max_percentile)."""
+    """FIFO of the last `capacity` advantages and the BAW percentile p. Each update pushes its batch, raises p
+    by `delta` before use (as the public code: update k uses min(k * delta, max_percentile)), returns the p-th."""
 
     def __init__(self, delta, max_percentile=80.0, capacity=ADV_QUEUE_SIZE):
         self.delta, self.max_percentile, self.capacity = delta, max_percentile, capacity
@@ -333,8 +305,7 @@ class AdvantageQueue:
 
 
 def compute_advantage(x, x_next, reward, actor, critic, gamma):
-    """A(s, a, g') = r + gamma V(s', g') - V(s, g'), V(s, g) = Q(s, pi(s, g), g) from the online
-    networks. x, x_next: normalised (s, g') and (s', g'); reward: 0 / 1."""
+    """A(s, a, g') = r + gamma V(s', g') - V(s, g') with V(s, g) = Q(s, pi(s, g), g), online networks; r: 0 / 1."""
     with torch.no_grad():
         xs = torch.cat([x, x_next])
         value, next_value = critic(xs, actor(xs)).chunk(2)
@@ -343,9 +314,8 @@ def compute_advantage(x, x_next, reward, actor, critic, gamma):
 
 def wgcsl_weights(advantage, offset, gamma, percentile_threshold, adv_clip=10.0, discount_weight=True,
                   adv_weight=True, baw=True):
-    """Per-sample policy weight w = DRW * GEAW * BAW; all ones with every factor off (GCSL).
-    advantage: (B,); offset: (B,) relabel offsets 1..T-t (the goal is ag[t + offset], so the public
-    code's i - t - 1 is offset - 1); percentile_threshold: BAW's p-th percentile of recent advantages."""
+    """Per-sample policy weight w = DRW * GEAW * BAW (all ones with every factor off: GCSL). advantage, offset: (B,);
+    the goal is ag[t + offset], so the public code's i - t - 1 is offset - 1."""
     w = torch.ones_like(advantage)
     if discount_weight:  # DRW: gamma^(i-t-1)
         w = w * gamma ** (offset - 1).to(advantage.dtype)
@@ -401,13 +371,10 @@ def update(batch, actor, actor_target, critic, critic_target, actor_optimizer, c
     x_next = torch.cat([batch["obs_next"], batch["goal"]], -1)
 
     # weights from the networks before this update, as in the public code
-    threshold = None
+    advantage = torch.zeros_like(batch["reward"])
     if args.adv_weight or args.baw:
         advantage = compute_advantage(x, x_next, batch["reward"], actor, critic, args.gamma)
-        if args.baw:
-            threshold = adv_queue.update(advantage.cpu().numpy())
-    else:
-        advantage = torch.zeros_like(batch["reward"])
+    threshold = adv_queue.update(advantage.cpu().numpy()) if args.baw else None
     weights = wgcsl_weights(advantage, batch["offset"], args.gamma, threshold, args.adv_clip,
                             args.discount_weight, args.adv_weight, args.baw)
     # weighted GCSL loss: mean(w * ||a - pi(s, g')||^2 / act_dim)
@@ -449,12 +416,11 @@ def explore_action(a, noise_eps, random_eps, rng):
 
 # This file's own
 def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, frames=None):
-    """Run one T-step episode in each env (reset samples the desired goals g ~ p(g)).
-    Returns the episodes, success at the last step, and the first step of success (-1: none)."""
-    n, max_action = envs.num_envs, envs.single_action_space.high
+    """One T-step episode per env (reset samples g ~ p(g)): the episodes, last-step success, first success step."""
+    max_action = envs.single_action_space.high
     ob, _ = envs.reset()
     obs, ag, g, actions = [ob["observation"]], [ob["achieved_goal"]], [], []
-    first_success = np.full(n, -1)
+    first_success = np.full(envs.num_envs, -1)  # -1: no success yet
     for t in range(T):
         g.append(ob["desired_goal"])
         a = policy_action(actor, obs_norm, goal_norm, ob["observation"], ob["desired_goal"], device)
@@ -476,14 +442,13 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, fra
 
 def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, frames=None):
     """Success rate over `n_test_rollouts` test episodes and the lengths of the successful ones."""
-    successes, lengths = [], []
-    while len(successes) < args.n_test_rollouts:
+    n, successes, lengths = args.n_test_rollouts, [], []
+    while len(successes) < n:
         _, success, first = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, False, frames)
         frames = None  # only the first batch of episodes is filmed
         successes.extend(success)
         lengths.extend(first)
-    successes = np.array(successes[: args.n_test_rollouts])
-    lengths = np.array(lengths[: args.n_test_rollouts])
+    successes, lengths = np.array(successes[:n]), np.array(lengths[:n])
     return float(successes.mean()), lengths[(successes > 0) & (lengths > 0)]
 
 
@@ -502,9 +467,8 @@ def main(args):
     eval_envs = make_vec_env(args.env_id, min(args.n_test_rollouts, 20), args.seed, 1, args.capture_video, rank)
     T = eval_envs.envs[0].spec.max_episode_steps
     compute_reward = eval_envs.envs[0].unwrapped.compute_reward
-    space = eval_envs.single_observation_space
+    space, act_dim = eval_envs.single_observation_space, eval_envs.single_action_space.shape[0]
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
-    act_dim = eval_envs.single_action_space.shape[0]
     check_buffer_size(args, T)
 
     # replay buffer, policy and value networks with their targets, the FIFO of advantages (BAW)
@@ -553,8 +517,7 @@ def main(args):
             t0 = time.time()
             for block in range(args.n_update_blocks):
                 for _ in range(args.n_batches):
-                    # every policy sample relabelled with a future goal g'; the critic's copy keeps g'
-                    # with probability relabel_ratio, else goes back to the desired goal g
+                    # policy samples all relabelled with g'; the critic's keep g' w.p. relabel_ratio, else g
                     batch, sample = make_batch(buffer.episodes(), args, compute_reward, obs_norm, goal_norm, rng,
                                                device)
                     # weights DRW x GEAW x BAW, the weighted policy step, then the critic's TD step
@@ -570,7 +533,7 @@ def main(args):
         state.updates += log.n_updates
 
         # test episodes with the deterministic online policy (the public code's test_with_polyak False)
-        success_rate, lengths, eval_s = run_evaluation(run, epoch, T, actor, obs_norm, goal_norm)
+        success_rate, lengths, eval_s = run_evaluation(run, f"epoch_{epoch + 1}", T, actor, obs_norm, goal_norm)
         state.epoch = epoch + 1
         log_epoch(run, writer, state, log, success_rate, lengths, eval_s)
         save_checkpoint(run, state, success_rate)
@@ -603,7 +566,7 @@ class EpochLog:
 
 def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
     """The epoch's row of progress.csv, its TensorBoard scalars and histograms, a line on the console."""
-    args, step, T, percentile = run.args, state.epoch, log.T, run.own["adv_queue"].percentile
+    step, T, percentile = state.epoch, log.T, run.own["adv_queue"].percentile
     means = {key: float(value) / log.n_updates for key, value in log.losses.items()}
     row = {"epoch": step, "episodes": state.episodes, "env_steps": state.env_steps, "updates": state.updates,
            "success_rate": success_rate, "train_success_rate": mean_over_ranks(float(np.mean(log.train_successes))),
@@ -612,29 +575,27 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
     state.rows.append(row)
     scalars = {"eval/success_rate": success_rate, "train/success_rate": row["train_success_rate"],
                **{f"losses/{key}": means[key] for key in ("critic_loss", "actor_loss", "mean_q", "mean_weight")},
-               "charts/baw_percentile": percentile,
-               "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
-               "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
-               "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}
+               "charts/baw_percentile": percentile, "charts/SPS": int(state.env_steps / (time.time() - run.start_time)),
+               "charts/episodes": state.episodes, "charts/env_steps": state.env_steps,
+               **{f"time/{key}": row[key] for key in ("rollout_s", "update_s", "eval_s")}}
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # GCQS paper, Fig. 2: relabel offsets used
-    if len(offsets):
-        writer.add_histogram("relabel/offset", offsets, step, bins=np.arange(0.5, T + 1.5))
-    if len(lengths):  # GCQS paper, Fig. 6: lengths of successful test episodes
-        writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
-    show_progress(f"epoch {step}/{args.n_epochs} | episodes {state.episodes} | env_steps {state.env_steps} | "
+    for tag, values in (("relabel/offset", offsets), ("eval/successful_episode_length", lengths)):  # and Fig. 6
+        if len(values):
+            writer.add_histogram(tag, values, step, bins=np.arange(0.5, T + 1.5))
+    show_progress(f"epoch {step}/{run.args.n_epochs} | episodes {state.episodes} | env_steps {state.env_steps} | "
                   f"success_rate {success_rate:.3f} | wall {row['wall_s']:.0f}s (rollout {log.rollout_s:.0f}s, "
                   f"update {log.update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
 
 
-def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
-    """Test episodes after an epoch (a GIF of the first with `--capture-video`); success over all workers."""
+def run_evaluation(run, gif, T, actor, obs_norm, goal_norm):
+    """Test episodes (with `--capture-video` the first as videos/{gif}.gif); success over all workers, time."""
     t0, frames = time.time(), [] if run.args.capture_video else None
     success_rate, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng,
                                             run.device, frames)
     if frames:
-        imageio.mimsave(os.path.join(run.run_dir, "videos", f"epoch_{epoch + 1}.gif"), frames, duration=40, loop=0)
+        imageio.mimsave(os.path.join(run.run_dir, "videos", f"{gif}.gif"), frames, duration=40, loop=0)
     return mean_over_ranks(success_rate), lengths, time.time() - t0
 
 
@@ -642,16 +603,15 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
     """`--evaluate`: the saved actor and normalisers on the test episodes; writes evaluation.csv."""
     for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
         module.load_state_dict(ckpt[name])
-    writer, frames, step = SummaryWriter(run_dir), [] if args.capture_video else None, ckpt.get("epoch", 0)
-    success_rate, lengths = evaluate_policy(eval_envs, T, actor, obs_norm, goal_norm, args, rng, device, frames)
+    run = SimpleNamespace(args=args, run_dir=run_dir, eval_envs=eval_envs, rng=rng, device=device)
+    success_rate, lengths, _ = run_evaluation(run, "evaluation", T, actor, obs_norm, goal_norm)
+    writer, step = SummaryWriter(run_dir), ckpt.get("epoch", 0)
     writer.add_scalar("eval/success_rate", success_rate, step)
     if len(lengths):
         writer.add_histogram("eval/successful_episode_length", lengths, step, bins=np.arange(0.5, T + 1.5))
     with open(os.path.join(run_dir, "evaluation.csv"), "w") as f:
         f.write(f"model,env_id,n_test_rollouts,env_action_noise,success_rate\n"
                 f"{args.evaluate},{args.env_id},{args.n_test_rollouts},{args.env_action_noise},{success_rate}\n")
-    if frames:
-        imageio.mimsave(os.path.join(run_dir, "videos", "evaluation.gif"), frames, duration=40, loop=0)
     print(f"evaluate {args.evaluate}: success_rate {success_rate:.3f} over {args.n_test_rollouts} "
           f"test episodes on {args.env_id} (written to {run_dir})")
     writer.close()
@@ -659,9 +619,8 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
 
 
 def prepare(args):
-    """Check the command line and settle the settings (`--resume`: the checkpoint's, its n_epochs unless
-    given; `--evaluate`: the saved env and width; else the task's defaults for those left at None),
-    join torchrun's group, name the run and make its folder."""
+    """Check the command line, settle the settings (`--resume`: the checkpoint's; `--evaluate`: the saved env and
+    width; else the task's defaults for those left at None), join torchrun's group, name the run, make its folder."""
     validate_args(args)
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
@@ -683,8 +642,7 @@ def prepare(args):
 
 
 def validate_args(args):
-    """Reject bad settings before any work: every message says what is wrong and what is right.
-    `batch_size`, `baw_delta` and `n_epochs` may be None (the per-task default, filled in later)."""
+    """Reject bad settings before any work, saying what is right; None (a per-task default, filled in later) passes."""
     checks = [(("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size", "buffer_size",
                 "hidden_dim", "n_test_rollouts"), lambda v: v > 0, "must be a positive integer"),
               (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
@@ -725,8 +683,8 @@ def check_env_id(env_id):
         fail(f"--env-id {env_id!r} could not be created ({type(e).__name__}: {e}).")
     space, keys = env.observation_space, {"observation", "achieved_goal", "desired_goal"}
     env.close()
-    if not (isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)) or not hasattr(env.unwrapped,
-                                                                                            "compute_reward"):
+    dict_space = isinstance(space, gym.spaces.Dict) and keys <= set(space.spaces)
+    if not (dict_space and hasattr(env.unwrapped, "compute_reward")):
         fail(f"--env-id {env_id!r} is not goal-conditioned: {SCRIPT}.py needs dict observations with keys "
              f"{sorted(keys)} and env.unwrapped.compute_reward (e.g. FetchPush-v4, HandReach-v3).")
 
@@ -950,14 +908,13 @@ def init_distributed(args):
     if args.evaluate is not None:
         fail("--evaluate runs in one process: start it with python, not torchrun.")
     rank, world_size, local_rank = (int(os.environ[name]) for name in names)
-    gpus = torch.cuda.device_count()
-    backend = args.dist_backend
+    gpus, backend = torch.cuda.device_count(), args.dist_backend
     if backend == "auto":
         backend = "nccl" if args.cuda and gpus > local_rank else "gloo"
+    if backend == "nccl" and gpus <= local_rank:
+        fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
+             f"worker (use --dist-backend gloo).")
     if backend == "nccl":
-        if gpus <= local_rank:
-            fail(f"--dist-backend nccl: rank {rank} (LOCAL_RANK {local_rank}) sees {gpus} GPU(s); nccl needs one per "
-                 f"worker (use --dist-backend gloo).")
         torch.cuda.set_device(local_rank)
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # before the group starts its threads
     try:
@@ -986,15 +943,29 @@ def init_distributed(args):
     return rank, world_size
 
 
-def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
-    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
-
-
 def distributed():
     return dist.is_available() and dist.is_initialized()
 
 
-def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back
+def rank_seed(seed, rank):  # rank 0 and a plain run keep `seed`; the envs' streams are 0 and 1
+    return seed if rank == 0 else int(np.random.SeedSequence([seed, 2, rank]).generate_state(1)[0])
+
+
+def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
+    flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
+
+
+def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
+    flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
+
+
+def mean_over_ranks(value):
+    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
+
+
+def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the result copied back; plain run: nothing
+    if not distributed() or not tensors:
+        return
     flat = torch.cat([t.detach().flatten() for t in tensors])
     flat = flat.to(torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else "cpu")
     op(flat)
@@ -1003,26 +974,12 @@ def flat_collective(tensors, op):  # `op` on the tensors flattened into one, the
             t.copy_(value.view_as(t))
 
 
-def broadcast_parameters(*modules):  # rank 0's parameters and buffers on every rank
-    if distributed():
-        flat_collective([t for m in modules for t in [*m.parameters(), *m.buffers()]], lambda x: dist.broadcast(x, 0))
-
-
-def all_reduce_grads(module):  # summed, as the baselines' MPI Allreduce (with Adam, sum or mean differ only in eps)
-    if distributed():
-        flat_collective([p.grad for p in module.parameters() if p.grad is not None], dist.all_reduce)
-
-
 def sum_over_ranks(*values):  # numbers or float64 arrays summed over all ranks in one collective; ints stay ints
     if not distributed():
         return values
     parts = [torch.as_tensor(np.asarray(value, np.float64)) for value in values]
     flat_collective(parts, dist.all_reduce)
     return tuple(int(round(float(p))) if isinstance(v, int) else p.numpy() for v, p in zip(values, parts))
-
-
-def mean_over_ranks(value):
-    return float(sum_over_ranks(float(value))[0]) / dist.get_world_size() if distributed() else value
 
 
 def broadcast_object(obj):  # rank 0's `obj` on every rank (e.g. the run name, which carries rank 0's clock)
@@ -1042,11 +999,10 @@ def gather_rank_states(state):  # rank 0 gets every other rank's own state in ra
 
 def check_in_sync(modules, where):  # every parameter bitwise equal on all ranks (min == max), or all stop
     if distributed():
-        low = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
-        high = low.clone()
-        flat_collective([low], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
-        flat_collective([high], lambda x: dist.all_reduce(x, dist.ReduceOp.MAX))
-        if differ := int((low != high).sum()):
+        flat = torch.cat([p.detach().flatten() for module in modules for p in module.parameters()])
+        low, minus_high = flat.clone(), -flat  # the minimum of -x is minus the maximum: one collective for both
+        flat_collective([low, minus_high], lambda x: dist.all_reduce(x, dist.ReduceOp.MIN))
+        if differ := int((low != -minus_high).sum()):
             fail(f"rank {dist.get_rank()}: {differ} of {low.numel()} parameters differ across the "
                  f"{dist.get_world_size()} workers {where}; the workers have drifted apart, stopping.")
 
