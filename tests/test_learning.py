@@ -2,15 +2,25 @@
 (about a minute here; a random policy scores about 0.1, and a broken update stays near it)."""
 import pytest
 
-from conftest import RL_SCRIPTS, only_run_dir, read_progress, run_script
+import torch
+
+from conftest import FORCED_PRIOR_DTYPE, RL_SCRIPTS, load, only_run_dir, read_progress, run_script
 
 BUDGET = ["--env-id", "FetchReach-v4", "--n-epochs", "8", "--n-cycles", "5", "--num-envs", "2",
           "--batch-size", "256", "--n-test-rollouts", "20", "--seed", "3"]
 
 
+def default_prior_is_float32():
+    """What `--prior-dtype auto` gives the default case here (float32 on a CPU without bf16)."""
+    if FORCED_PRIOR_DTYPE:
+        return FORCED_PRIOR_DTYPE == "float32"
+    return load("gcqs").resolve_prior_dtype("auto", torch.device("cpu")) == torch.float32
+
+
 CASES = [(script, []) for script in RL_SCRIPTS]
-if "gcqs" in RL_SCRIPTS:  # the prior in float32 too (the default is bfloat16 where the CPU has it)
-    CASES.append(("gcqs", ["--prior-dtype", "float32"]))
+if "gcqs" in RL_SCRIPTS:
+    if not default_prior_is_float32():  # the prior in float32 too; where auto is float32 the default case is that run
+        CASES.append(("gcqs", ["--prior-dtype", "float32"]))
     CASES.append(("gcqs", ["--bc-action", "sample"]))  # the public code's BC term, no longer the default
 
 
