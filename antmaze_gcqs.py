@@ -5,13 +5,16 @@ order: Args, mazes and env, normaliser, buffer, K subgoals (Eq. 14), networks, u
 
 Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (docs/antmaze.md has the detail):
 - `--maze` U, S, Pi, Omega are the benchmark's layouts (via `maze_map`); UMaze, Medium, Large gymnasium's (L: Large).
-- Cells of 4 units against 8, success radius 0.45 against 2.5 (1.25 per cell), the ant's actions [-1, 1] against +-30.
-- Training: a goal in a random free cell from a start in another; test: the layout's start cell to its goal cell.
+- Cells of 4 units against 8; success radius 2.5 (the benchmark's at cell 4, 0.625 of a cell) for U, S, Pi, Omega.
+- Ant steps of 0.1 s (frame skip 10, the benchmark's HIRO ant) for U, S, Pi, Omega; actions [-1, 1] against +-30.
+- UMaze, Medium, Large keep gymnasium's radius 0.45 and 0.05 s steps (frame skip 5).
+- Training: a goal in a random free cell from a start in another (`--train-start fixed`: from the test start cell).
+- Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
 - One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
 - Rewards: the Fetch tasks' -1 / 0 (gymnasium's sparse AntMaze reward is 0 / 1).
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` draws with replacement from the allowed achieved goals, not all T+1 (unbiased).
-- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes.
+- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes (then 10 per path cell).
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
 import csv
@@ -23,7 +26,8 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from collections import deque
+from dataclasses import asdict, dataclass, replace
 from datetime import timedelta
 from types import SimpleNamespace
 from typing import Literal, Optional
@@ -62,8 +66,12 @@ class Args:
     """T, steps of every episode; default: U 500, S, Pi, Omega 1000 (the paper), UMaze 700, Medium, Large 1000"""
     contact_forces: bool = False
     """if toggled, the observation keeps gymnasium's 78 contact forces (107 values instead of 29)"""
-    success_radius: float = 0.45
-    """distance to the goal that counts as reached (gymnasium's 0.45; the benchmark's 2.5 per 8-unit cell is 1.25)"""
+    success_radius: Optional[float] = None
+    """distance to the goal counted as reached; default: U, S, Pi, Omega 2.5 (the benchmark's at cell 4), others 0.45"""
+    frame_skip: Optional[int] = None
+    """MuJoCo steps of 0.01 s per env step; default: U, S, Pi, Omega 10 (the benchmark's 0.1 s), else 5 (gymnasium's)"""
+    train_start: Literal["random", "fixed"] = "random"
+    """training starts: in a random free cell (the paper), or fixed in the test start cell (BEAG); goals random"""
     n_epochs: int = 20
     """number of epochs (the paper gives none for AntMaze; 20 are 1M env steps on U: docs/speed.md)"""
     n_cycles: int = 50
@@ -114,6 +122,8 @@ class Args:
     """std of Gaussian noise (times max action) on every executed action, training and test (D.4)"""
     n_test_rollouts: int = 10
     """deterministic test episodes from the start cell to the goal cell after each epoch (Table 1)"""
+    distance_episodes: int = 10
+    """test episodes per cell of the shortest path from start to goal cell, each epoch (0: off; docs/antmaze.md)"""
     eval_stochastic: bool = False
     """if toggled, test episodes use sampled actions (as the public code) instead of tanh(mu)"""
     save_model: bool = True
@@ -168,8 +178,11 @@ MAZES = {  # wall map (drawn row by row), test start cell, test goal cell (row, 
     "Large": (maps.LARGE_MAZE, (1, 1), (7, 9)),
 }
 EPISODE_STEPS = {"U": 500, "S": 1000, "Pi": 1000, "Omega": 1000, "UMaze": 700, "Medium": 1000, "Large": 1000}
+BENCHMARK = ("U", "S", "Pi", "Omega")  # the benchmark's radius and ant step; gymnasium's for its own layouts
+SUCCESS_RADIUS = {maze: 2.5 if maze in BENCHMARK else 0.45 for maze in MAZES}  # 2.5: HIGL's U, BEAG's AntMazeSmall
+FRAME_SKIP = {maze: 10 if maze in BENCHMARK else 5 for maze in MAZES}  # x 0.01 s: 0.1 s (HIRO's ant), 0.05 s
 CELL_SIZE = 4.0  # gymnasium-robotics' maze_size_scaling for the ant
-VIDEO_EVERY = 4  # one frame every 4 env steps (0.2 s of ant time)
+VIDEO_EVERY = 4  # one frame every 4 env steps (0.4 s of ant time at frame skip 10, 0.2 s at 5)
 
 
 def resolve_maze(name):
@@ -185,10 +198,36 @@ def resolve_maze(name):
     return by_lower[name.lower()]
 
 
+def resolve_defaults(args):
+    """The per-maze defaults of `--success-radius` and `--frame-skip` where they are None (what the run records)."""
+    if args.success_radius is None:
+        args.success_radius = SUCCESS_RADIUS[args.maze]
+    if args.frame_skip is None:
+        args.frame_skip = FRAME_SKIP[args.maze]
+    return args
+
+
 def maze_cells(maze):
     """Wall map for gymnasium, the test start and goal cells, and the free cells, as (row, column) pairs."""
     walls, start, goal = MAZES[maze]
     return walls, start, goal, [(i, j) for i, row in enumerate(walls) for j, cell in enumerate(row) if cell == 0]
+
+
+def corridor_path(maze):
+    """The cells of the shortest 4-neighbour path through free cells from the test start cell to its goal cell (BFS,
+    neighbours tried up, down, left, right), the start left out: [next to the start, ..., the goal cell]."""
+    walls, start, goal, _ = maze_cells(maze)
+    parent, todo = {start: None}, deque([start])
+    while todo:
+        i, j = todo.popleft()
+        for cell in ((i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)):
+            if walls[cell[0]][cell[1]] == 0 and cell not in parent:
+                parent[cell] = (i, j)
+                todo.append(cell)
+    path = [goal]
+    while parent[path[-1]] != start:
+        path.append(parent[path[-1]])
+    return path[::-1]
 
 
 def start_to_goal_options(maze):
@@ -217,13 +256,18 @@ class AntPositionObservation(gym.ObservationWrapper):
         return {**ob, "observation": np.concatenate([ob["achieved_goal"], ob["observation"]])}
 
 
-def make_env(maze, T, contact_forces, render=False):
-    walls = maze_cells(maze)[0]
+def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start="random"):
+    """One env; frame_skip None: the maze's default; train_start fixed: resets without options start in the test
+    start cell (gymnasium's "r" cell), with the goal in a random other free cell."""
+    walls, start = maze_cells(maze)[:2]
+    if train_start == "fixed":
+        walls = [["r" if (i, j) == start else cell for j, cell in enumerate(row)] for i, row in enumerate(walls)]
 
     def thunk():
         # one goal per episode: continuing_task=True runs all T steps, reset_target=False keeps the goal
         kwargs = dict(maze_map=walls, continuing_task=True, reset_target=False, max_episode_steps=T,
-                      include_cfrc_ext_in_observation=contact_forces)
+                      include_cfrc_ext_in_observation=contact_forces,
+                      frame_skip=FRAME_SKIP[maze] if frame_skip is None else frame_skip)
         if render:  # from above: the frame has the maze's aspect, so fitting its rows in the 45-deg fovy fits all
             width, height = video_shape(walls)
             distance = 1.1 * (CELL_SIZE * len(walls)) / 2 / math.tan(math.radians(22.5))
@@ -234,14 +278,20 @@ def make_env(maze, T, contact_forces, render=False):
     return thunk
 
 
-def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False, rank=0):
-    """`n` envs in lockstep, no autoreset: every episode is exactly T steps. Seeds from SeedSequence([seed, stream,
-    rank]), rank left out for rank 0: no two seeds, streams (0 train, 1 test) or torchrun ranks share one."""
-    envs = gym.vector.SyncVectorEnv([make_env(maze, T, contact_forces, render_first and i == 0) for i in range(n)],
-                                    autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-    key = [seed, stream, rank] if rank > 0 else [seed, stream]
-    envs.reset(seed=[int(s) for s in np.random.SeedSequence(key).generate_state(n)])
+def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False, rank=0, frame_skip=None,
+                 train_start="random"):
+    """`n` envs in lockstep, no autoreset: every episode is exactly T steps, seeded by `env_seeds`."""
+    envs = gym.vector.SyncVectorEnv([make_env(maze, T, contact_forces, render_first and i == 0, frame_skip, train_start)
+                                     for i in range(n)], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    envs.reset(seed=env_seeds(n, seed, stream, rank))
     return envs
+
+
+def env_seeds(n, seed, stream, rank=0):
+    """Seeds from SeedSequence([seed, stream, rank]), rank left out for rank 0: no two seeds, streams (0 train,
+    1 test, 3 path cells) or torchrun ranks share one."""
+    key = [seed, stream, rank] if rank > 0 else [seed, stream]
+    return [int(s) for s in np.random.SeedSequence(key).generate_state(n)]
 
 
 def env_rng_states(envs):
@@ -666,22 +716,45 @@ def rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore, opt
     return episodes, stats
 
 
-def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, gif=None):
-    """Test episodes from the start cell to the goal cell: success rate, mean final and closest distance to the
-    goal over `n_test_rollouts`, and the lengths of the successful ones; with a `gif` path, the first batch filmed."""
-    stats, frames = {}, [] if gif else None
-    options = start_to_goal_options(args.maze)
-    while len(stats.get("success", [])) < args.n_test_rollouts:
+def play_test_episodes(n, envs, T, actor, obs_norm, goal_norm, args, rng, device, options, frames=None):
+    """`n` test episodes with these reset options, in batches of the env set's size (`frames`: the first batch
+    filmed): each episode's `rollout` stats."""
+    stats = {}
+    while len(stats.get("success", [])) < n:
         filmed = None if stats else frames  # only the first batch of episodes
         _, batch = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, False, options, filmed)
         for key, value in batch.items():
             stats[key] = np.concatenate([stats.get(key, []), value])
+    return {key: value[:n] for key, value in stats.items()}
+
+
+def evaluate_policy(envs, T, actor, obs_norm, goal_norm, args, rng, device, gif=None):
+    """Test episodes from the start cell to the goal cell: success rate, mean final and closest distance to the
+    goal over `n_test_rollouts`, and the lengths of the successful ones; with a `gif` path, the first batch filmed."""
+    frames = [] if gif else None
+    stats = play_test_episodes(args.n_test_rollouts, envs, T, actor, obs_norm, goal_norm, args, rng, device,
+                               start_to_goal_options(args.maze), frames)
     if frames:
         imageio.mimsave(gif, frames, duration=50, loop=0)
-    stats = {key: value[: args.n_test_rollouts] for key, value in stats.items()}
     lengths = stats["first_success"][stats["success"] > 0].astype(np.int64)
     return {"success_rate": float(stats["success"].mean()), "final_distance": float(stats["final_distance"].mean()),
             "min_distance": float(stats["min_distance"].mean())}, lengths
+
+
+def evaluate_path_cells(envs, seeds, cells, T, actor, obs_norm, goal_norm, args, device):
+    """Success against distance: `--distance-episodes` deterministic episodes from the start cell to each of `cells`
+    (`corridor_path`) in turn, on `envs` reseeded with `seeds` first (the same noise every epoch, an action-noise
+    generator of their own): per cell the success rate and the mean final distance, (N,) each."""
+    envs.reset(seed=seeds)
+    rng, args = np.random.default_rng(seeds), replace(args, eval_stochastic=False)  # no other stream is touched
+    start = MAZES[args.maze][1]
+    success, final = [], []
+    for cell in cells:
+        options = {"reset_cell": np.array(start), "goal_cell": np.array(cell)}
+        stats = play_test_episodes(args.distance_episodes, envs, T, actor, obs_norm, goal_norm, args, rng, device,
+                                   options)
+        success.append(stats["success"].mean()), final.append(stats["final_distance"].mean())
+    return np.array(success), np.array(final)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -702,7 +775,7 @@ def main(args):
 
     T = args.max_episode_steps or EPISODE_STEPS[args.maze]
     eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
-                             args.capture_video, rank)
+                             args.capture_video, rank, args.frame_skip)
     space, act_dim = eval_envs.single_observation_space, eval_envs.single_action_space.shape[0]
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
 
@@ -712,7 +785,12 @@ def main(args):
     obs_norm, goal_norm = Normalizer(obs_dim), Normalizer(goal_dim)
     if args.evaluate is not None:
         return evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device)
-    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank)
+    envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank,
+                        frame_skip=args.frame_skip, train_start=args.train_start)
+    distance_envs = None if args.distance_episodes == 0 else make_vec_env(  # success against distance, stream 3
+        args.maze, min(args.distance_episodes, 20), args.seed, 3, T, args.contact_forces, rank=rank,
+        frame_skip=args.frame_skip)
+    PROGRESS_COLUMNS[:] = progress_columns(0 if distance_envs is None else len(corridor_path(args.maze)))
     actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
     critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
     broadcast_parameters(actor, critic)  # rank 0's initial networks on every worker
@@ -726,7 +804,8 @@ def main(args):
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer, "obs_norm": obs_norm,
              "goal_norm": goal_norm}  # in a checkpoint, rank 0's for all workers; `own`: each worker's
     run = SimpleNamespace(args=args, run_name=run_name, run_dir=run_dir, rank=rank, world_size=world_size, rng=rng,
-                          device=device, envs=envs, eval_envs=eval_envs, saved=saved, own={"buffer": buffer})
+                          device=device, envs=envs, eval_envs=eval_envs, distance_envs=distance_envs, saved=saved,
+                          own={"buffer": buffer})
     state = restore(run, ckpt)
     writer = open_logs(run, state)
     print(f"{SCRIPT} on AntMaze_{args.maze}: T={T}, obs {obs_dim}, goal {goal_dim}, action {act_dim}, "
@@ -735,7 +814,7 @@ def main(args):
     for epoch in range(state.epoch, args.n_epochs):  # Algorithm 1, line 3
         log = EpochLog(T, state)
         for cycle in range(args.n_cycles):
-            # Algorithm 1, lines 4-5: a random goal from a random start, collect with pi, store
+            # Algorithm 1, lines 4-5: a random goal from a random start (or the start cell), collect with pi, store
             t0 = time.time()
             episodes, stats = rollout(envs, T, actor, obs_norm, goal_norm, args, rng, device, explore=True)
             buffer.store(episodes)
@@ -767,20 +846,30 @@ def main(args):
             report_cycle(run, state, log, epoch, cycle)
         state.updates += log.n_updates
 
-        # test episodes from the start cell to the goal cell, then the epoch's log and checkpoint
+        # test episodes from the start cell to the goal cell and to each cell on the way, the epoch's log, checkpoint
         result, lengths, eval_s = run_evaluation(run, epoch, T, actor, obs_norm, goal_norm)
+        by_cell = run_distance_evaluation(run, T, actor, obs_norm, goal_norm)  # {} with --distance-episodes 0
         state.epoch = epoch + 1
-        log_epoch(run, writer, state, log, result, lengths, eval_s)
+        log_epoch(run, writer, state, log, result, lengths, eval_s, by_cell)
         save_checkpoint(run, state, result["success_rate"])
     finish(run, writer)
+    if distance_envs is not None:
+        distance_envs.close()
 
 
 # =============================================================================================
 # Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
 # =============================================================================================
-PROGRESS_COLUMNS = ("epoch episodes env_steps updates success_rate final_distance min_distance train_success_rate "
-                    "train_min_distance critic_loss q_bc_loss kl_loss kl kl_fraction mean_q log_std abs_action "
-                    "distinct_subgoals prior_rows wall_s rollout_s update_s eval_s").split()
+BASE_COLUMNS = ("epoch episodes env_steps updates success_rate final_distance min_distance train_success_rate "
+                "train_min_distance critic_loss q_bc_loss kl_loss kl kl_fraction mean_q log_std abs_action "
+                "distinct_subgoals prior_rows wall_s rollout_s update_s eval_s").split()
+PROGRESS_COLUMNS = list(BASE_COLUMNS)  # progress.csv's header (`write_progress`); `main` sets this run's
+
+
+def progress_columns(n_cells):
+    """The columns of a run whose distance evaluation covers `n_cells` path cells (0: none)."""
+    cells = [f"{kind}_cell_{k}" for kind in ("success", "distance") for k in range(1, n_cells + 1)]
+    return BASE_COLUMNS + cells + (["distance_eval_s"] if n_cells else [])
 
 
 class EpochLog:
@@ -806,7 +895,7 @@ class EpochLog:
         self.offset_counts += np.bincount(sample["offset"], minlength=self.T + 1)
 
 
-def log_epoch(run, writer, state, log, result, lengths, eval_s):
+def log_epoch(run, writer, state, log, result, lengths, eval_s, by_cell):
     """The epoch's row of progress.csv, its TensorBoard scalars and histograms, a line on the console."""
     args, step, T = run.args, state.epoch, log.T
     means = {key: float(value) / log.n_updates for key, value in log.losses.items()}
@@ -815,7 +904,8 @@ def log_epoch(run, writer, state, log, result, lengths, eval_s):
            "train_min_distance": mean_over_ranks(float(np.mean(log.train_closest))), **means,
            "distinct_subgoals": round(log.distinct / (args.n_cycles * args.num_envs), 3),
            "prior_rows": round(log.prior_rows / log.n_updates, 1), "wall_s": round(time.time() - run.start_time, 2),
-           "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2)}
+           "rollout_s": round(log.rollout_s, 2), "update_s": round(log.update_s, 2), "eval_s": round(eval_s, 2),
+           **by_cell}
     state.rows.append(row)
     scalars = {**{f"eval/{key}": row[key] for key in ("success_rate", "final_distance", "min_distance")},
                **{f"losses/{key}": row[key] for key in ("critic_loss", "q_bc_loss", "kl_loss", "mean_q")},
@@ -826,6 +916,8 @@ def log_epoch(run, writer, state, log, result, lengths, eval_s):
                "losses/kl_estimate": row["kl"], "prior/distinct_subgoals_per_episode": row["distinct_subgoals"],
                "prior/kl_fraction": row["kl_fraction"], "prior/rows_per_update": row["prior_rows"],
                "charts/SPS": int(state.env_steps / (time.time() - run.start_time))}
+    for key, value in by_cell.items():  # success against distance
+        scalars[f"time/{key}" if key == "distance_eval_s" else f"eval_distance/{key}"] = value
     for tag, value in scalars.items():
         writer.add_scalar(tag, value, step)
     offsets = np.repeat(np.arange(1, T + 1), log.offset_counts[1:])  # Fig. 2: relabel offsets used
@@ -837,6 +929,10 @@ def log_epoch(run, writer, state, log, result, lengths, eval_s):
                   f"success_rate {result['success_rate']:.3f} | final distance {result['final_distance']:.2f} | "
                   f"closest {result['min_distance']:.2f} | wall {row['wall_s']:.0f}s (rollout {log.rollout_s:.0f}s, "
                   f"update {log.update_s:.0f}s, eval {eval_s:.0f}s)", final=True)
+    if by_cell:
+        cells = [value for key, value in by_cell.items() if key.startswith("success_cell_")]
+        show_progress(f"  success by path cell, nearest first: {' '.join(f'{v:.2f}' for v in cells)} "
+                      f"({by_cell['distance_eval_s']:.0f}s)", final=True)
 
 
 def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
@@ -845,6 +941,21 @@ def run_evaluation(run, epoch, T, actor, obs_norm, goal_norm):
     result, lengths = evaluate_policy(run.eval_envs, T, actor, obs_norm, goal_norm, run.args, run.rng, run.device,
                                       gif if run.args.capture_video else None)
     return {key: mean_over_ranks(value) for key, value in result.items()}, lengths, time.time() - t0
+
+
+def run_distance_evaluation(run, T, actor, obs_norm, goal_norm):
+    """The success-against-distance episodes after an epoch, averaged over workers: {success_cell_k, distance_cell_k,
+    distance_eval_s}, k = 1 nearest the start; {} when `--distance-episodes 0`."""
+    if run.distance_envs is None:
+        return {}
+    t0, args = time.time(), run.args
+    seeds = env_seeds(run.distance_envs.num_envs, args.seed, 3, run.rank)
+    success, final = evaluate_path_cells(run.distance_envs, seeds, corridor_path(args.maze), T, actor, obs_norm,
+                                         goal_norm, args, run.device)
+    success, final = (value / run.world_size for value in sum_over_ranks(success, final))
+    return {**{f"success_cell_{k}": float(v) for k, v in enumerate(success, 1)},
+            **{f"distance_cell_{k}": float(v) for k, v in enumerate(final, 1)},
+            "distance_eval_s": round(time.time() - t0, 2)}
 
 
 def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device):
@@ -868,20 +979,24 @@ def evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm
 
 
 def prepare(args):
-    """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the
-    saved maze, T, observation, radius and width), join torchrun's group, name the run and make its folder."""
+    """Check the command line and settle the settings (`--resume`: the checkpoint's; `--evaluate`: the saved maze, T,
+    observation, radius, frame skip and width; else the maze's defaults), join torchrun's group, name the run and
+    make its folder."""
     validate_args(args)
     if args.resume is not None and args.evaluate is not None:
         fail("--resume and --evaluate exclude each other: give one.")
     rank, world_size = init_distributed(args)  # (0, 1) in a plain run
     ckpt = None
+    if args.resume is not None or args.evaluate is not None:
+        ckpt = load_checkpoint(args.resume or args.evaluate, "--resume" if args.resume else "--evaluate")
+        for key, before in (("frame_skip", 5), ("train_start", "random"), ("distance_episodes", 0)):
+            ckpt["args"].setdefault(key, before)  # a checkpoint from before these flags ran so
     if args.resume is not None:
-        ckpt = load_checkpoint(args.resume, "--resume")
         args = resumed_args(args, ckpt, world_size)
     elif args.evaluate is not None:
-        ckpt = load_checkpoint(args.evaluate, "--evaluate")
-        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "hidden_dim"):
+        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "frame_skip", "hidden_dim"):
             setattr(args, key, ckpt["args"][key])
+    resolve_defaults(args)
     check_buffer_size(args, args.max_episode_steps or EPISODE_STEPS[args.maze])  # before the run's folder
     return (args, ckpt, rank, world_size, *make_run_dir(args, ckpt, rank, f"AntMaze_{args.maze}"))
 
@@ -892,13 +1007,15 @@ def validate_args(args):
     checks = [(("n_epochs", "n_cycles", "num_envs", "n_batches", "n_update_blocks", "batch_size", "buffer_size",
                 "hidden_dim", "n_test_rollouts", "prior_chunk_rows", "n_subgoals"), lambda v: v > 0,
                "must be a positive integer"),
-              (("max_episode_steps",), lambda v: v is None or v > 0, "must be a positive integer"),
+              (("max_episode_steps", "frame_skip"), lambda v: v is None or v > 0, "must be a positive integer"),
+              (("distance_episodes",), lambda v: v >= 0, "must be >= 0 (0: no success-against-distance evaluation)"),
+              (("success_radius",), lambda v: v is None or v > 0.0, "must be > 0"),
               (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
                "is a probability/fraction and must be in [0, 1]"),
               (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
               (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,
                "must be >= 0"),
-              (("actor_lr", "critic_lr", "dist_timeout_s", "success_radius"), lambda v: v > 0.0, "must be > 0"),
+              (("actor_lr", "critic_lr", "dist_timeout_s"), lambda v: v > 0.0, "must be > 0"),
               (("sync_check_every",), lambda v: v >= 0, "must be >= 0 (0: only before each checkpoint)")]
     for names, ok, rule in checks:
         for name in names:

@@ -84,8 +84,8 @@ def timings(fn, reps):
 
 def filled_buffer(T, n_episodes, seed=0):
     """A buffer of real U-maze episodes from an untrained policy with exploration noise."""
-    args = am.Args(maze="U", max_episode_steps=T, num_envs=2)
-    envs = am.make_vec_env("U", 2, seed, 0, T)
+    args = am.resolve_defaults(am.Args(maze="U", max_episode_steps=T, num_envs=2))  # the U maze's radius, frame skip
+    envs = am.make_vec_env("U", 2, seed, 0, T, frame_skip=args.frame_skip)
     space = envs.single_observation_space
     obs_dim, goal_dim, act_dim = space["observation"].shape[0], 2, envs.single_action_space.shape[0]
     actor = am.Actor(obs_dim, goal_dim, act_dim)
@@ -101,7 +101,7 @@ def filled_buffer(T, n_episodes, seed=0):
 
 
 def time_update(buffer, obs_norm, goal_norm, dims, K, batch_size, reps, beta=0.2):
-    args = am.Args(n_subgoals=K, batch_size=batch_size, beta=beta)
+    args = am.resolve_defaults(am.Args(n_subgoals=K, batch_size=batch_size, beta=beta))
     actor, actor_target = am.Actor(*dims), am.Actor(*dims)
     critic, critic_target = am.Critic(*dims), am.Critic(*dims)
     actor_target.load_state_dict(actor.state_dict()), critic_target.load_state_dict(critic.state_dict())
@@ -194,7 +194,7 @@ def run_epochs(args):
             rows = list(csv.DictReader(f))
         print(f"epoch {epoch}: " + ", ".join(f"{k} {rows[-1][k]}" for k in
                                             ("success_rate", "final_distance", "min_distance", "rollout_s",
-                                             "update_s", "eval_s")), flush=True)
+                                             "update_s", "eval_s", "distance_eval_s") if k in rows[-1]), flush=True)
         spent = time.time() - started
         if args.budget_s is None:
             if epoch >= args.epochs:
@@ -212,7 +212,7 @@ def costs(rows, n_cycles, paper_env_steps):
     first = rows[1:] or rows  # the first epoch also builds the environments and fills fresh pages
     rollout = np.mean([float(r["rollout_s"]) for r in first])
     update = np.mean([float(r["update_s"]) for r in first])
-    eval_s = np.mean([float(r["eval_s"]) for r in first])
+    eval_s = np.mean([float(r["eval_s"]) + float(r.get("distance_eval_s") or 0) for r in first])  # both evaluations
     steps_per_epoch = n_cycles * num_envs * T
     per_step = (rollout + update) / steps_per_epoch  # collection and its 40 updates per cycle
     cycles = paper_env_steps / (num_envs * T)

@@ -1,6 +1,7 @@
 """antmaze_gcqs.py: the mazes, the goals, the K-subgoal prior on long episodes, the twins of
 gcqs.py's pieces, and the script as a user runs it (tiny runs, resume, evaluate, bad input, video)."""
 import ast
+import json
 import math
 import tracemalloc
 from collections import deque
@@ -14,10 +15,10 @@ from conftest import ROOT, load, only_run_dir, read_progress, run_script
 
 am = load("antmaze_gcqs")
 gcqs = load("gcqs")
-TIMING = {"wall_s", "rollout_s", "update_s", "eval_s"}
-# A whole run in seconds: 20-step episodes, 2 cycles of 2 episodes, 4 updates of 32 samples.
+TIMING = {"wall_s", "rollout_s", "update_s", "eval_s", "distance_eval_s"}
+# A whole run in seconds: 20-step episodes, 2 cycles of 2 episodes, 4 updates of 32 samples, 2 episodes per path cell.
 TINY = ["--max-episode-steps", "20", "--n-cycles", "2", "--n-batches", "4", "--batch-size", "32",
-        "--n-test-rollouts", "2", "--n-subgoals", "8"]
+        "--n-test-rollouts", "2", "--n-subgoals", "8", "--distance-episodes", "2"]
 NOISE = 0.25 * am.CELL_SIZE  # gymnasium's position noise around a cell's centre
 
 
@@ -26,13 +27,23 @@ def cell_of(env, xy):
 
 
 def reachable(walls, start):
-    seen, todo = {start}, deque([start])
+    return set(steps_from(walls, start))
+
+
+def steps_from(walls, start):
+    """{cell: fewest 4-neighbour steps through free cells from start}."""
+    steps, todo = {start: 0}, deque([start])
     while todo:
         i, j = todo.popleft()
         for cell in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
-            if walls[cell[0]][cell[1]] == 0 and cell not in seen:
-                seen.add(cell), todo.append(cell)
-    return seen
+            if walls[cell[0]][cell[1]] == 0 and cell not in steps:
+                steps[cell] = steps[(i, j)] + 1
+                todo.append(cell)
+    return steps
+
+
+def centre(walls, cell):  # gymnasium's cell_rowcol_to_xy: the maze centred on (0, 0), y up
+    return np.array([(cell[1] + 0.5 - len(walls[0]) / 2), (len(walls) / 2 - cell[0] - 0.5)]) * am.CELL_SIZE
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,6 +184,89 @@ def test_env_seeds_do_not_overlap():
     again = am.make_vec_env("Large", 10, 1, 0, T=5)
     assert {tuple(np.round(g, 6)) for g in again.reset()[0]["desired_goal"]} == goals[0]
     again.close()
+
+
+def test_per_maze_radius_frame_skip_and_the_env_step():
+    """U, S, Pi, Omega: the benchmark's radius 2.5 (0.625 of a 4-unit cell) and 0.1 s ant steps; gymnasium's
+    layouts: its 0.45 and 0.05 s. Explicit values win; the env's own clock advances by frame_skip x 0.01 s."""
+    for maze in am.MAZES:
+        args = am.resolve_defaults(am.Args(maze=maze))
+        assert (args.success_radius, args.frame_skip) == ((2.5, 10) if maze in ("U", "S", "Pi", "Omega") else (0.45, 5))
+    assert am.SUCCESS_RADIUS["U"] / am.CELL_SIZE == 0.625
+    args = am.resolve_defaults(am.Args(maze="S", success_radius=0.45, frame_skip=5))
+    assert (args.success_radius, args.frame_skip) == (0.45, 5)
+    for maze, frame_skip, dt in [("U", None, 0.1), ("Omega", None, 0.1), ("UMaze", None, 0.05), ("U", 5, 0.05)]:
+        env = am.make_env(maze, 3, False, frame_skip=frame_skip)()
+        ant = env.unwrapped.ant_env
+        env.reset(seed=0)
+        before = ant.data.time
+        env.step(np.zeros(8, np.float32))
+        assert ant.model.opt.timestep == 0.01 and ant.frame_skip == round(dt / 0.01)
+        assert ant.dt == pytest.approx(dt, abs=1e-12) and ant.data.time - before == pytest.approx(dt, abs=1e-9)
+        env.close()
+
+
+def test_train_start_fixed_starts_in_the_start_cell():
+    """--train-start fixed: every training reset puts the torso in the test start cell, the goal in a random other
+    free cell; random starts cover the maze. Test resets (with options) are the same either way."""
+    walls, start, goal, free = am.maze_cells("U")
+    starts, goals = {}, {}
+    for mode in ("fixed", "random"):
+        envs = am.make_vec_env("U", 4, 1, 0, T=3, train_start=mode)
+        env = envs.envs[0]
+        starts[mode], goals[mode] = [], []
+        for _ in range(15):
+            ob, _ = envs.reset()
+            starts[mode] += [cell_of(env, xy) for xy in ob["achieved_goal"]]
+            goals[mode] += [cell_of(env, xy) for xy in ob["desired_goal"]]
+        ob, _ = envs.reset(options=am.start_to_goal_options("U"))
+        assert {cell_of(env, xy) for xy in ob["achieved_goal"]} == {start}
+        assert {cell_of(env, xy) for xy in ob["desired_goal"]} == {goal}
+        envs.close()
+    assert len(starts["fixed"]) == 60 and set(starts["fixed"]) == {start}
+    assert set(goals["fixed"]) == set(free) - {start}
+    assert set(starts["random"]) == set(free) and all(g != s for g, s in zip(goals["random"], starts["random"]))
+
+
+def test_corridor_paths():
+    """The cells of the shortest way from the start cell to the goal cell, the start left out."""
+    assert am.corridor_path("U") == [(1, 2), (1, 3), (2, 3), (3, 3), (3, 2), (3, 1)]
+    lengths = {}
+    for maze in am.MAZES:
+        walls, start, goal, _ = am.maze_cells(maze)
+        path = am.corridor_path(maze)
+        assert abs(path[0][0] - start[0]) + abs(path[0][1] - start[1]) == 1 and path[-1] == goal
+        assert all(abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 for a, b in zip(path, path[1:]))
+        assert all(walls[i][j] == 0 for i, j in path) and start not in path and len(set(path)) == len(path)
+        steps = steps_from(walls, start)
+        assert [steps[cell] for cell in path] == list(range(1, len(path) + 1))  # each cell k steps away: shortest
+        lengths[maze] = len(path)
+    assert [lengths[m] for m in ("U", "S", "Pi", "Omega", "UMaze")] == [6, 16, 14, 14, 6]
+
+
+class ZeroActor(torch.nn.Module):  # tanh(mu) = 0: no action
+    def forward(self, x):
+        return torch.zeros(len(x), 8), torch.zeros(len(x), 8)
+
+
+def test_distance_evaluation_with_zero_actions():
+    """A goal in the start cell is within 3 (> the 2.83 its noise allows) from the first step: success 1.0;
+    cells farther away: the ant never gets there, the final distance is the cells' distance. The env set is
+    reseeded on each call: the same numbers twice."""
+    walls, start = am.maze_cells("U")[:2]
+    args = am.Args(maze="U", success_radius=3.0, frame_skip=10, distance_episodes=4, max_episode_steps=5)
+    envs = am.make_vec_env("U", 4, 1, 3, T=5)
+    seeds = am.env_seeds(4, 1, 3)
+    cells = [start, (1, 3), (3, 1), (3, 3)]
+    norms = am.Normalizer(29), am.Normalizer(2)
+    success, final = am.evaluate_path_cells(envs, seeds, cells, 5, ZeroActor(), *norms, args, torch.device("cpu"))
+    np.testing.assert_array_equal(success, [1.0, 0.0, 0.0, 0.0])
+    expected = [np.linalg.norm(centre(walls, cell) - centre(walls, start)) for cell in cells]  # 0, 8, 8, 11.3
+    assert np.all(np.abs(final - expected) < [2.83, 1.5, 1.5, 1.5]), (final, expected)
+    again = am.evaluate_path_cells(envs, seeds, cells, 5, ZeroActor(), *norms, args, torch.device("cpu"))
+    np.testing.assert_array_equal(again[1], final)
+    assert am.env_seeds(4, 1, 3) != am.env_seeds(4, 1, 1) != am.env_seeds(4, 1, 0)  # not the test or train envs'
+    envs.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,6 +497,9 @@ def assert_clean_error(proc, *needles):
     (["--maze", "Spiral"], ["--maze 'Spiral' is not a known maze", "U, S, Pi, Omega, UMaze, Medium, Large"]),
     (["--resume", "missing.pt"], ["no such file"]),
     (["--buffer-size", "600"], ["must hold at least one cycle", "1000"]),
+    (["--frame-skip", "0"], ["--frame-skip must be a positive integer, got 0"]),
+    (["--success-radius", "-1"], ["--success-radius must be > 0, got -1.0"]),
+    (["--distance-episodes", "-1"], ["--distance-episodes must be >= 0", "got -1"]),
 ])
 def test_bad_input_exits_before_work(args, needles, tmp_path):
     proc = run_script("antmaze_gcqs", args, tmp_path, timeout=120)
@@ -414,6 +511,7 @@ def test_bad_input_exits_before_work(args, needles, tmp_path):
     ("maze", "Z", "Valid mazes: U, S, Pi"), ("n_subgoals", 0, "positive integer"),
     ("max_episode_steps", 0, "positive integer"), ("success_radius", 0.0, "> 0"), ("batch_size", -1, "positive"),
     ("relabel_ratio", 1.5, "[0, 1]"), ("gamma", 1.0, "[0, 1)"), ("beta", -0.1, ">= 0"),
+    ("frame_skip", -2, "positive integer"), ("distance_episodes", -3, ">= 0"), ("success_radius", -1.0, "> 0"),
 ])
 def test_validate_args_rejects(field, value, needle, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -433,6 +531,42 @@ def test_tiny_run_of_each_maze_finishes(maze, tmp_path):
     assert float(row["success_rate"]) == 0.0  # 10 steps cannot cross a cell
     assert 0 < float(row["min_distance"]) <= float(row["final_distance"])  # the closest includes the last step
     assert 1 < float(row["prior_rows"]) <= 32 * 8
+
+
+def test_distance_evaluation_columns_and_independence(tmp_path):
+    """--distance-episodes writes success_cell_k / distance_cell_k per path cell (TensorBoard eval_distance/...) and
+    changes no other number: the same run with it off has the same progress.csv and actor. --train-start fixed
+    starts every stored training episode in the start cell."""
+    on, off = tmp_path / "on", tmp_path / "off"
+    on.mkdir(), off.mkdir()
+    fixed = [*TINY, "--n-epochs", "1", "--train-start", "fixed"]
+    proc = run_script("antmaze_gcqs", fixed, on)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "success by path cell, nearest first:" in proc.stdout
+    assert run_script("antmaze_gcqs", [*fixed, "--distance-episodes", "0"], off).returncode == 0
+    (row,) = read_progress(only_run_dir(on))
+    (plain,) = read_progress(only_run_dir(off))
+    cells = [f"{kind}_cell_{k}" for kind in ("success", "distance") for k in range(1, 7)]
+    assert list(row) == [*am.BASE_COLUMNS, *cells, "distance_eval_s"] and list(plain) == am.BASE_COLUMNS
+    assert {k: v for k, v in plain.items() if k not in TIMING} == {k: row[k] for k in plain if k not in TIMING}
+    walls, start = am.maze_cells("U")[:2]
+    for k, cell in enumerate(am.corridor_path("U"), 1):  # 20 steps of an untrained ant: it stays near its start
+        assert float(row[f"success_cell_{k}"]) in (0.0, 0.5, 1.0)
+        away = np.linalg.norm(centre(walls, cell) - centre(walls, start))
+        assert abs(float(row[f"distance_cell_{k}"]) - away) < 2.0, (k, row[f"distance_cell_{k}"], away)
+    ckpts = [torch.load(only_run_dir(d) / "checkpoint.pt", weights_only=True) for d in (on, off)]
+    assert all(torch.equal(a, b) for a, b in zip(ckpts[0]["actor"].values(), ckpts[1]["actor"].values()))
+    assert ckpts[0]["args"]["train_start"] == "fixed" and ckpts[0]["args"]["distance_episodes"] == 2
+    first_xy = ckpts[0]["buffer"]["data"]["ag"][:, 0].numpy()  # the torso's x, y at each training episode's start
+    assert len(first_xy) == 4 and np.all(np.abs(first_xy - centre(walls, start)) <= NOISE + 0.05)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(only_run_dir(on))).Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {f"eval_distance/{c}" for c in cells} | {"time/distance_eval_s", "eval/success_rate"} <= tags
+    assert events.Scalars("eval_distance/distance_cell_6")[0].value == pytest.approx(float(row["distance_cell_6"]))
+    table = events.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert "|success_radius|2.5|" in table and "|frame_skip|10|" in table  # the resolved values, as run
 
 
 def test_u_maze_run_resume_evaluate(tmp_path):
@@ -457,6 +591,8 @@ def test_u_maze_run_resume_evaluate(tmp_path):
     assert "final distance" in proc.stdout and "closest" in proc.stdout
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert ckpt["script"] == "antmaze_gcqs" and ckpt["epoch"] == 2 and ckpt["buffer"]["size"] == 8
+    assert (ckpt["args"]["success_radius"], ckpt["args"]["frame_skip"]) == (2.5, 10)  # the U maze's, as run
+    assert all(f"success_cell_{k}" in r and f"distance_cell_{k}" in r for r in rows for k in range(1, 7))
     assert ckpt["buffer"]["data"]["obs"].shape == (8, 21, 29)
     assert ckpt["progress"][-1]["min_distance"] == float(rows[-1]["min_distance"])
 
@@ -466,7 +602,9 @@ def test_u_maze_run_resume_evaluate(tmp_path):
     proc = run_script("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
     assert proc.returncode == 0, proc.stderr[-3000:]
     resumed = read_progress(part_dir)
-    assert len(resumed) == 2
+    assert len(resumed) == 2 and list(resumed[0]) == list(rows[0])  # with the distance evaluation's columns
+    kept = torch.load(part_dir / "checkpoint.pt", weights_only=True)["args"]
+    assert (kept["success_radius"], kept["frame_skip"], kept["distance_episodes"]) == (2.5, 10, 2)
     for a, b in zip(rows, resumed):
         assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
     assert_clean_error(run_script("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part),
@@ -507,3 +645,42 @@ def test_capture_video_top_down(tmp_path):
     frame = frames[0].astype(float)
     rows = np.array_split(frame, 5, axis=0)
     assert np.abs(rows[1][:, 48:144].mean((0, 1)) - rows[2][:, 48:144].mean((0, 1))).sum() > 30
+
+
+def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
+    """benchmarks/antmaze_levels.py: the zero-action and random-action levels of the script's own evaluation, once
+    per setting (the cache answers the second time), and the success-against-path-cell figure of a run."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("antmaze_levels", ROOT / "benchmarks" / "antmaze_levels.py")
+    levels = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(levels)
+    settings = levels.resolved({"maze": "u", "max_episode_steps": 10, "frame_skip": None, "success_radius": None,
+                                "distance_episodes": 2, "seed": 1})
+    assert levels.key_of(settings) == "U T=10 frame_skip=10 radius=2.5 episodes=2 seed=1"
+    cache = tmp_path / "chance_levels.json"
+    found = levels.levels(settings, str(cache))
+    walls, start = am.maze_cells("U")[:2]
+    assert found["cells"] == [list(cell) for cell in am.corridor_path("U")] and found["env_steps"] == 6 * 2 * 10
+    away = [np.linalg.norm(centre(walls, cell) - centre(walls, start)) for cell in am.corridor_path("U")]
+    assert found["zero"]["success"] == [0.0] * 6  # 1 s of an idle ant: never within 2.5 of a cell 4+ units away
+    assert np.all(np.abs(np.array(found["zero"]["final_distance"]) - away) < 2.0)
+    assert all(0.0 <= v <= 1.0 for v in found["random"]["success"])
+
+    def never(settings):
+        raise AssertionError("computed again")
+
+    monkeypatch.setattr(levels, "compute_levels", never)
+    assert levels.levels(settings, str(cache)) == found  # from the cache
+    monkeypatch.setattr(levels, "compute_levels", lambda settings: {"other": settings["success_radius"]})
+    other = {**settings, "success_radius": 3.0}
+    levels.levels(other, str(cache))
+    assert sorted(json.loads(cache.read_text())) == [levels.key_of(settings), levels.key_of(other)]
+    run = tmp_path / "run"
+    run.mkdir()
+    columns = [f"success_cell_{k}" for k in range(1, 7)]
+    (run / "progress.csv").write_text("epoch," + ",".join(columns) + "\n" + "".join(
+        f"{e}," + ",".join(str(min(1.0, e / k)) for k in range(1, 7)) + "\n" for e in (1, 2, 3)))
+    figure = tmp_path / "cells.png"
+    levels.draw([str(run)], (), str(cache), False, settings, str(figure))  # no saved model: these settings
+    assert figure.stat().st_size > 10_000
