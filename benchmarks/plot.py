@@ -537,6 +537,17 @@ def decide_default(summaries):
     scored = sorted(((v, n) for n, v in scores.items() if v is not None), reverse=True)
     so_far = ", ".join(f"{n} {v:.3f}" for v, n in scored)
     if lacking:
+        # bounds on each reading's seeds 1-3 mean, a missing or partial seed counted as 0 (low) or 1 (high)
+        known = {s["name"]: [s["per_seed_score"].get(seed) for seed in DECISION_SEEDS] for s in summaries
+                 if s["name"] in KL_ON}
+        low = {n: sum(v or 0.0 for v in k) / len(k) for n, k in known.items()}
+        high = {n: sum(1.0 if v is None else v for v in k) / len(k) for n, k in known.items()}
+        leader = max(low, key=low.get)
+        if all(low[leader] > high[n] for n in known if n != leader):
+            bounds = ", ".join(f"{n} at most {high[n]:.3f}" for n in known if n != leader)
+            lines.append(f"Decision: **{leader}** becomes the default, whatever the missing seeds give: {leader} "
+                         f"{low[leader]:.3f} at least, {bounds} (a missing seed counted as 1.0; {'; '.join(lacking)}).")
+            return leader, lines
         lines.append(f"Decision: not decidable yet: {'; '.join(lacking)}.")
         if so_far:
             lines.append(f"(So far, on the complete seeds there are, not a decision: {so_far}.)")

@@ -242,6 +242,28 @@ def test_subgoal_readings_not_decidable_names_what_is_missing(tmp_path):
     assert (out / "subgoals.png").stat().st_size > 20_000
 
 
+def test_subgoal_decision_before_every_seed_when_no_missing_seed_can_change_it(tmp_path):
+    """all at 0.9 on seeds 1-3; future and ahead low on seeds 2-3 and missing seed 1: even a seed 1 at 1.0
+    leaves them below all, so the rule decides now; with all's seeds lower it does not."""
+    runs = {("results", "gcqs", seed): [0.1] * 10 + [0.9] * 10 for seed in (1, 2, 3)}
+    for seed in (2, 3):
+        runs["ablations", "gcqs-sgfuture", seed] = [0.2] * 20
+        runs["ablations", "gcqs-sgahead", seed] = [0.1] * 20
+    results, ablations = make_reading_tree(tmp_path, runs)
+    out = tmp_path / "fig"
+    out.mkdir()
+    got = plot.plot_subgoal_readings(plot.load_results(results), plot.load_results(ablations), None, out)
+    assert got["decision"] == "all"
+    assert ("Decision: **all** becomes the default, whatever the missing seeds give: all 0.900 at least, "
+            "future at most 0.467, ahead at most 0.400 (a missing seed counted as 1.0; future: seed 1 missing; "
+            "ahead: seed 1 missing).") in got["text"]
+    runs = {**runs, **{("results", "gcqs", seed): [0.1] * 10 + [0.4] * 10 for seed in (1, 2, 3)}}
+    results, ablations = make_reading_tree(tmp_path / "second", runs)
+    got = plot.plot_subgoal_readings(plot.load_results(results), plot.load_results(ablations), None, out)
+    assert got["decision"] is None  # future could still reach (0.2 + 0.2 + 1.0) / 3 = 0.467 > 0.4
+    assert "Decision: not decidable yet: future: seed 1 missing; ahead: seed 1 missing." in got["text"]
+
+
 def test_subgoal_readings_five_seed_target(tmp_path):
     runs = dict(READING_RUNS)
     for seed in (4, 5):
