@@ -11,7 +11,7 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Training: a goal in a random free cell from a start in another (`--train-start fixed`: from the test start cell).
 - Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
 - One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
-- Rewards: the Fetch tasks' -1 / 0 (gymnasium's sparse AntMaze reward is 0 / 1).
+- Rewards: the Fetch tasks' -1 / 0 at `--reward-radius` (default: the success radius; gymnasium's: 0 / 1).
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` draws with replacement from the allowed achieved goals, not all T+1 (unbiased).
 - Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes (then 10 per path cell).
@@ -68,6 +68,8 @@ class Args:
     """if toggled, the observation keeps gymnasium's 78 contact forces (107 values instead of 29)"""
     success_radius: Optional[float] = None
     """distance to the goal counted as reached; default: U, S, Pi, Omega 2.5 (the benchmark's at cell 4), others 0.45"""
+    reward_radius: Optional[float] = None
+    """the training reward's radius (0 within it of the goal g or g', else -1); default: --success-radius"""
     frame_skip: Optional[int] = None
     """MuJoCo steps of 0.01 s per env step; default: U, S, Pi, Omega 10 (the benchmark's 0.1 s), else 5 (gymnasium's)"""
     train_start: Literal["random", "fixed"] = "random"
@@ -199,11 +201,13 @@ def resolve_maze(name):
 
 
 def resolve_defaults(args):
-    """The per-maze defaults of `--success-radius` and `--frame-skip` where they are None (what the run records)."""
+    """The per-maze defaults of `--success-radius`, `--frame-skip`, `--reward-radius` where None (the run records them)."""
     if args.success_radius is None:
         args.success_radius = SUCCESS_RADIUS[args.maze]
     if args.frame_skip is None:
         args.frame_skip = FRAME_SKIP[args.maze]
+    if args.reward_radius is None:
+        args.reward_radius = args.success_radius
     return args
 
 
@@ -770,8 +774,8 @@ def main(args):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     prior_dtype = resolve_prior_dtype(args.prior_dtype, device)
 
-    def compute_reward(achieved_goal, desired_goal, info):  # the Fetch tasks' -1 / 0 at --success-radius
-        return sparse_reward(achieved_goal, desired_goal, args.success_radius)
+    def compute_reward(achieved_goal, desired_goal, info):  # the Fetch tasks' -1 / 0 at --reward-radius
+        return sparse_reward(achieved_goal, desired_goal, args.reward_radius)
 
     T = args.max_episode_steps or EPISODE_STEPS[args.maze]
     eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
@@ -1009,7 +1013,7 @@ def validate_args(args):
                "must be a positive integer"),
               (("max_episode_steps", "frame_skip"), lambda v: v is None or v > 0, "must be a positive integer"),
               (("distance_episodes",), lambda v: v >= 0, "must be >= 0 (0: no success-against-distance evaluation)"),
-              (("success_radius",), lambda v: v is None or v > 0.0, "must be > 0"),
+              (("success_radius", "reward_radius"), lambda v: v is None or v > 0.0, "must be > 0"),
               (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
                "is a probability/fraction and must be in [0, 1]"),
               (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),

@@ -23,7 +23,7 @@ import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMING = {"wall_s", "rollout_s", "update_s", "eval_s"}
+TIMING = {"wall_s", "rollout_s", "update_s", "eval_s", "distance_eval_s"}
 COMMON = ["--seed", "5", "--n-epochs", "2", "--n-cycles", "3", "--num-envs", "2", "--n-batches", "5",
           "--batch-size", "64"]
 ENV_ARGS = {

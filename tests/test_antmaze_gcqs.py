@@ -174,6 +174,37 @@ def test_success_and_reward_at_the_radius():
     env.close()
 
 
+def test_training_reward_at_reward_radius_success_at_success_radius(tmp_path, monkeypatch):
+    """--reward-radius sets the relabelled samples' reward (0 within it of g or g', else -1), also at g' within
+    the success radius 2.5; the success counted in the test and training episodes stays at 2.5."""
+    samples, make_batch, rollout = [], am.make_batch, am.rollout
+    successes = []
+
+    def spy_batch(*a, **kw):
+        out = make_batch(*a, **kw)
+        samples.append(out[2])
+        return out
+
+    def spy_rollout(envs, T, actor, obs_norm, goal_norm, args, *rest, **kw):
+        episodes, stats = rollout(envs, T, actor, obs_norm, goal_norm, args, *rest, **kw)
+        gap = np.linalg.norm(episodes["ag"][:, 1:] - episodes["g"], axis=-1).min(1)
+        successes.append((stats["success"], gap <= args.success_radius))
+        return episodes, stats
+
+    monkeypatch.setattr(am, "make_batch", spy_batch)
+    monkeypatch.setattr(am, "rollout", spy_rollout)
+    monkeypatch.chdir(tmp_path)
+    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=64, n_test_rollouts=2,
+                    n_subgoals=8, distance_episodes=0, n_epochs=1, reward_radius=0.02, save_model=False))
+    gap = np.concatenate([np.linalg.norm(s["goal"] - s["ag_next"], axis=-1) for s in samples])
+    reward = np.concatenate([s["reward"] for s in samples])
+    np.testing.assert_array_equal(reward, np.where(gap <= 0.02, 0.0, -1.0))
+    assert (reward == 0).any() and ((reward == -1) & (gap <= 2.5)).mean() > 0.3  # -1 inside the success radius
+    assert len(successes) == 3  # two training cycles, one test batch
+    for success, within in successes:
+        np.testing.assert_array_equal(success, within)
+
+
 def test_env_seeds_do_not_overlap():
     goals = []
     for seed, stream in [(1, 0), (2, 0), (1, 1)]:
@@ -194,7 +225,9 @@ def test_per_maze_radius_frame_skip_and_the_env_step():
         assert (args.success_radius, args.frame_skip) == ((2.5, 10) if maze in ("U", "S", "Pi", "Omega") else (0.45, 5))
     assert am.SUCCESS_RADIUS["U"] / am.CELL_SIZE == 0.625
     args = am.resolve_defaults(am.Args(maze="S", success_radius=0.45, frame_skip=5))
-    assert (args.success_radius, args.frame_skip) == (0.45, 5)
+    assert (args.success_radius, args.frame_skip, args.reward_radius) == (0.45, 5, 0.45)  # the reward's follows
+    assert [am.resolve_defaults(am.Args(maze=m, reward_radius=r)).reward_radius
+            for m, r in [("U", None), ("UMaze", None), ("U", 0.3)]] == [2.5, 0.45, 0.3]
     for maze, frame_skip, dt in [("U", None, 0.1), ("Omega", None, 0.1), ("UMaze", None, 0.05), ("U", 5, 0.05)]:
         env = am.make_env(maze, 3, False, frame_skip=frame_skip)()
         ant = env.unwrapped.ant_env
@@ -512,6 +545,7 @@ def test_bad_input_exits_before_work(args, needles, tmp_path):
     ("max_episode_steps", 0, "positive integer"), ("success_radius", 0.0, "> 0"), ("batch_size", -1, "positive"),
     ("relabel_ratio", 1.5, "[0, 1]"), ("gamma", 1.0, "[0, 1)"), ("beta", -0.1, ">= 0"),
     ("frame_skip", -2, "positive integer"), ("distance_episodes", -3, ">= 0"), ("success_radius", -1.0, "> 0"),
+    ("reward_radius", 0.0, "> 0"),
 ])
 def test_validate_args_rejects(field, value, needle, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -1,0 +1,122 @@
+"""What `antmaze_gcqs.py`'s first training episodes hold, and which of their hindsight goals the reward already calls
+reached (a benchmark, not a test). Docs: docs/antmaze.md#what-the-first-episodes-teach.
+
+The script's own training envs (stream 0), `rollout` with exploration (Gaussian noise `--noise-eps`, a uniform random
+action with probability `--random-eps`), an untrained actor seeded as the script seeds it (or a saved model's, with
+`--model`), and `relabel_future` (ratio 0.8, future goals): per frame skip, how far the ant's torso gets from where
+the episode started (final and largest displacement), how far the relabelled goal g' lies from ag[t+1], and the share
+of relabelled samples whose reward is already 0 (g' within the radius of ag[t+1]) at each radius of `--radii`. A
+sample rewarded 0 says "reached" whatever the action did; at the share near 1 the critic learns almost nothing
+about walking from its relabelled goals.
+
+python benchmarks/antmaze_explore.py --maze U --out benchmarks/results/antmaze/explore_U.json
+"""
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import antmaze_gcqs as am  # noqa: E402
+
+
+@dataclass
+class Args:
+    maze: str = "U"
+    """the maze (as antmaze_gcqs.py's --maze)"""
+    frame_skips: tuple[int, ...] = (10, 5)
+    """ant steps to compare (10: the benchmark's 0.1 s, the default for U, S, Pi, Omega; 5: gymnasium's 0.05 s)"""
+    episodes: int = 40
+    """training episodes per frame skip (20 cycles of the script's 2 envs)"""
+    radii: tuple[float, ...] = (0.1, 0.25, 0.45, 1.0, 2.5)
+    """reward radii at which to count the relabelled samples already rewarded 0"""
+    samples: int = 100_000
+    """relabelled samples drawn per frame skip (as the script's minibatches: `relabel_future`)"""
+    model: Optional[str] = None
+    """a best_model.pt or checkpoint.pt: explore with its actor and normalisers instead of an untrained actor"""
+    seed: int = 1
+    """the run's seed: training env seeds SeedSequence([seed, 0]) and the actor's initial weights, as the script"""
+    out: Optional[str] = None
+    """write the figures here as JSON"""
+
+
+def explore(args, frame_skip):
+    """Episodes as the script's first training cycles collect them: (episodes, stats) over `args.episodes`."""
+    run_args = am.resolve_defaults(replace(am.Args(), maze=am.resolve_maze(args.maze), frame_skip=frame_skip,
+                                           seed=args.seed))
+    T = am.EPISODE_STEPS[run_args.maze]
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip)
+    space = envs.single_observation_space
+    obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
+    actor = am.Actor(obs_dim, goal_dim, envs.single_action_space.shape[0], run_args.hidden_dim)
+    obs_norm, goal_norm = am.Normalizer(obs_dim), am.Normalizer(goal_dim)
+    if args.model is not None:
+        saved = am.load_checkpoint(args.model, "--model")
+        actor.load_state_dict(saved["actor"])
+        obs_norm.load_state_dict(saved["obs_norm"]), goal_norm.load_state_dict(saved["goal_norm"])
+    batches = []
+    while sum(len(b[0]["ag"]) for b in batches) < args.episodes:
+        batches.append(am.rollout(envs, T, actor, obs_norm, goal_norm, run_args, rng, "cpu", explore=True))
+    envs.close()
+    episodes = {key: np.concatenate([b[0][key] for b in batches])[:args.episodes] for key in batches[0][0]}
+    return episodes, run_args, rng
+
+
+def measure(args, frame_skip):
+    t0 = time.time()
+    episodes, run_args, rng = explore(args, frame_skip)
+    ag = episodes["ag"]  # (N, T+1, 2): the torso's x, y
+    displacement = np.linalg.norm(ag - ag[:, :1], axis=-1)
+    sample = am.relabel_future(episodes, args.samples, run_args.relabel_ratio,
+                               lambda a, g, info: am.sparse_reward(a, g, run_args.success_radius), rng)
+    relabelled = sample["offset"] > 0
+    gap = np.linalg.norm(sample["goal"] - sample["ag_next"], axis=-1)[relabelled]
+    start_goal = np.linalg.norm(episodes["g"][:, 0] - ag[:, 0], axis=-1)
+    return {"frame_skip": frame_skip, "episodes": len(ag), "T": ag.shape[1] - 1,
+            "final_displacement": float(displacement[:, -1].mean()),
+            "max_displacement": float(displacement.max(1).mean()),
+            "max_displacement_p90": float(np.quantile(displacement.max(1), 0.9)),
+            "path_length": float(np.linalg.norm(np.diff(ag, axis=1), axis=-1).sum(1).mean()),
+            "start_to_goal": float(start_goal.mean()), "start_to_goal_min": float(start_goal.min()),
+            "relabelled_gap_quantiles": {q: float(np.quantile(gap, float(q))) for q in ("0.5", "0.9", "0.99")},
+            "relabelled_reward0_share": {str(r): float((gap <= r).mean()) for r in args.radii},
+            "abs_action": float(np.abs(episodes["actions"]).mean()), "seconds": round(time.time() - t0, 1)}
+
+
+def main(args):
+    if args.episodes < 1 or args.samples < 1 or any(r <= 0 for r in args.radii) or any(k < 1 for k in args.frame_skips):
+        sys.exit("error: --episodes, --samples, --frame-skips must be >= 1 and --radii > 0")
+    if args.model is not None and not os.path.isfile(args.model):
+        sys.exit(f"error: --model {args.model!r} is not a file (a best_model.pt or checkpoint.pt of antmaze_gcqs.py)")
+    rows = [measure(args, k) for k in args.frame_skips]
+    print(f"{args.maze}, {rows[0]['episodes']} training episodes of T = {rows[0]['T']} per frame skip, "
+          f"{'the model ' + args.model if args.model else 'an untrained actor'} with the script's exploration")
+    head = " | ".join(f"reward 0 at {r}" for r in args.radii)
+    print(f"| frame skip | final / largest displacement | path length | start to goal | g' to ag[t+1] median / p90 | "
+          f"{head} | |a| |")
+    for row in rows:
+        shares = " | ".join(f"{row['relabelled_reward0_share'][str(r)]:.3f}" for r in args.radii)
+        q = row["relabelled_gap_quantiles"]
+        print(f"| {row['frame_skip']} | {row['final_displacement']:.2f} / {row['max_displacement']:.2f} | "
+              f"{row['path_length']:.1f} | {row['start_to_goal']:.1f} | {q['0.5']:.2f} / {q['0.9']:.2f} | {shares} | "
+              f"{row['abs_action']:.2f} |")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump({"command": "python " + " ".join(sys.argv), "args": vars(args), "torch_threads":
+                       torch.get_num_threads(), "rows": rows}, f, indent=1)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
