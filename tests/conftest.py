@@ -5,6 +5,7 @@ import subprocess
 import sys
 from functools import lru_cache
 from pathlib import Path
+from types import SimpleNamespace
 
 ROOT = Path(__file__).resolve().parents[1]
 # Every algorithm script; the shared-piece tests run over each so that the twins stay equivalent.
@@ -44,6 +45,28 @@ def run_script(name, args, cwd, timeout=600):
     args = with_prior_dtype(name, args)
     return subprocess.run([sys.executable, str(ROOT / f"{name}.py"), *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def run_in_process(name, args, cwd):
+    """What `python name.py args` does, the script's last line `main(tyro.cli(Args))`, in this process:
+    no interpreter and torch start, about 3 s of each subprocess here. Returns returncode, stdout and
+    stderr like run_script; any exception but SystemExit propagates, so a traceback fails the test."""
+    import contextlib
+    import io
+    import signal
+
+    m, out, err, code = load(name), io.StringIO(), io.StringIO(), 0
+    here, sigint = os.getcwd(), signal.getsignal(signal.SIGINT)  # main installs its Ctrl-C handler
+    try:
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            m.main(m.tyro.cli(m.Args, args=[str(a) for a in with_prior_dtype(name, args)]))
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        os.chdir(here)
+        signal.signal(signal.SIGINT, sigint)
+    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def read_progress(run_dir):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, load, only_run_dir, read_progress, run_script
+from conftest import ROOT, load, only_run_dir, read_progress, run_in_process, run_script
 
 am = load("antmaze_gcqs")
 gcqs = load("gcqs")
@@ -535,9 +535,16 @@ def assert_clean_error(proc, *needles):
     (["--distance-episodes", "-1"], ["--distance-episodes must be >= 0", "got -1"]),
 ])
 def test_bad_input_exits_before_work(args, needles, tmp_path):
-    proc = run_script("antmaze_gcqs", args, tmp_path, timeout=120)
+    """In this process (the script's `__main__` line); the next test runs one case from the shell."""
+    proc = run_in_process("antmaze_gcqs", args, tmp_path)
     assert_clean_error(proc, *needles)
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("progress.csv"))
+
+
+def test_bad_input_from_the_shell(tmp_path):
+    proc = run_script("antmaze_gcqs", ["--maze", "Spiral"], tmp_path, timeout=120)
+    assert_clean_error(proc, "--maze 'Spiral' is not a known maze", "U, S, Pi, Omega, UMaze, Medium, Large")
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("field, value, needle", [
@@ -556,8 +563,8 @@ def test_validate_args_rejects(field, value, needle, capsys):
 
 @pytest.mark.parametrize("maze", [m for m in am.MAZES if m != "U"])
 def test_tiny_run_of_each_maze_finishes(maze, tmp_path):
-    proc = run_script("antmaze_gcqs", [*TINY, "--maze", maze.lower(), "--max-episode-steps", "10", "--n-epochs", "1",
-                                       "--no-save-model"], tmp_path)
+    proc = run_in_process("antmaze_gcqs", [*TINY, "--maze", maze.lower(), "--max-episode-steps", "10", "--n-epochs",
+                                           "1", "--no-save-model"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"antmaze_gcqs on AntMaze_{maze}: T=10, obs 29, goal 2, action 8, K=8" in proc.stdout
     (row,) = read_progress(only_run_dir(tmp_path))
@@ -577,7 +584,7 @@ def test_distance_evaluation_columns_and_independence(tmp_path):
     proc = run_script("antmaze_gcqs", fixed, on)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "success by path cell, nearest first:" in proc.stdout
-    assert run_script("antmaze_gcqs", [*fixed, "--distance-episodes", "0"], off).returncode == 0
+    assert run_in_process("antmaze_gcqs", [*fixed, "--distance-episodes", "0"], off).returncode == 0
     (row,) = read_progress(only_run_dir(on))
     (plain,) = read_progress(only_run_dir(off))
     cells = [f"{kind}_cell_{k}" for kind in ("success", "distance") for k in range(1, 7)]
@@ -604,8 +611,9 @@ def test_distance_evaluation_columns_and_independence(tmp_path):
 
 
 def test_u_maze_run_resume_evaluate(tmp_path):
-    """A tiny U-maze run, then everything that reads its outputs: resume equals the uninterrupted
-    run, the seed matters, checkpoints are refused with messages, --evaluate logs the test figures."""
+    """A tiny U-maze run from the shell, then everything that reads its outputs (in this process): resume
+    equals the uninterrupted run, the seed matters, checkpoints are refused with messages, --evaluate logs
+    the test figures."""
     full, part, other = tmp_path / "full", tmp_path / "part", tmp_path / "other"
     for folder in (full, part, other):
         folder.mkdir()
@@ -631,9 +639,9 @@ def test_u_maze_run_resume_evaluate(tmp_path):
     assert ckpt["progress"][-1]["min_distance"] == float(rows[-1]["min_distance"])
 
     # resume after epoch 1 gives the same progress.csv as the uninterrupted run
-    assert run_script("antmaze_gcqs", [*TINY, "--n-epochs", "1"], part).returncode == 0
+    assert run_in_process("antmaze_gcqs", [*TINY, "--n-epochs", "1"], part).returncode == 0
     part_dir = only_run_dir(part)
-    proc = run_script("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
+    proc = run_in_process("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
     assert proc.returncode == 0, proc.stderr[-3000:]
     resumed = read_progress(part_dir)
     assert len(resumed) == 2 and list(resumed[0]) == list(rows[0])  # with the distance evaluation's columns
@@ -641,23 +649,24 @@ def test_u_maze_run_resume_evaluate(tmp_path):
     assert (kept["success_radius"], kept["frame_skip"], kept["distance_episodes"]) == (2.5, 10, 2)
     for a, b in zip(rows, resumed):
         assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
-    assert_clean_error(run_script("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part),
-                       "already finished 2 epochs")
+    assert_clean_error(run_in_process("antmaze_gcqs", ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"],
+                                      part), "already finished 2 epochs")
 
     # another seed, other numbers
-    assert run_script("antmaze_gcqs", [*TINY, "--n-epochs", "1", "--seed", "2"], other).returncode == 0
+    assert run_in_process("antmaze_gcqs", [*TINY, "--n-epochs", "1", "--seed", "2"], other).returncode == 0
     first = read_progress(only_run_dir(other))[0]
     assert {k: v for k, v in first.items() if k not in TIMING} != {k: v for k, v in rows[0].items() if k not in TIMING}
 
     broken = tmp_path / "truncated.pt"
     broken.write_bytes((run_dir / "checkpoint.pt").read_bytes()[:5000])
-    assert_clean_error(run_script("antmaze_gcqs", ["--resume", broken], tmp_path, 120), "not a readable checkpoint")
+    assert_clean_error(run_in_process("antmaze_gcqs", ["--resume", broken], tmp_path), "not a readable checkpoint")
     foreign = tmp_path / "foreign.pt"
     torch.save({"script": "gcqs"}, foreign)
-    assert_clean_error(run_script("antmaze_gcqs", ["--evaluate", foreign], tmp_path, 120),
+    assert_clean_error(run_in_process("antmaze_gcqs", ["--evaluate", foreign], tmp_path),
                        "not written by antmaze_gcqs.py")
 
-    proc = run_script("antmaze_gcqs", ["--evaluate", run_dir / "best_model.pt", "--n-test-rollouts", "3"], tmp_path)
+    proc = run_in_process("antmaze_gcqs", ["--evaluate", run_dir / "best_model.pt", "--n-test-rollouts", "3"],
+                          tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "success_rate" in proc.stdout and "closest" in proc.stdout
     (evaluation,) = (tmp_path / "runs").glob("AntMaze_U__eval__*/evaluation.csv")

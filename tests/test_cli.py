@@ -1,12 +1,10 @@
 """The scripts as a user runs them: bad input, aliases, smoke runs, determinism, checkpoints,
 resume and evaluation. Parametrised over every algorithm script where the behaviour is shared."""
-import shutil
-
 import numpy as np
 import pytest
 import torch
 
-from conftest import RL_SCRIPTS, TINY, load, only_run_dir, read_progress, run_script
+from conftest import RL_SCRIPTS, TINY, load, only_run_dir, read_progress, run_in_process, run_script
 
 TIMING = {"wall_s", "rollout_s", "update_s", "eval_s"}
 
@@ -29,9 +27,17 @@ def assert_clean_error(proc, *needles):
     (["--resume", "missing.pt"], ["no such file"]),
 ])
 def test_bad_input_exits_before_work(script, args, needles, tmp_path):
-    proc = run_script(script, args, tmp_path, timeout=120)
+    """In this process (the script's `__main__` line); the next test runs one case from the shell."""
+    proc = run_in_process(script, args, tmp_path)
     assert_clean_error(proc, *needles)
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("progress.csv"))
+
+
+@pytest.mark.parametrize("script", RL_SCRIPTS)
+def test_bad_input_from_the_shell(script, tmp_path):
+    proc = run_script(script, ["--env-id", "FetchPsh-v4"], tmp_path, timeout=120)
+    assert_clean_error(proc, "not a registered environment", "FetchPush-v4")
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("script", RL_SCRIPTS)
@@ -64,7 +70,7 @@ def test_validate_args_rejects_gcqs_only(field, value, needle, capsys):
 
 @pytest.mark.parametrize("script", RL_SCRIPTS)
 def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
-    """One tiny run per script, then everything that reads its outputs."""
+    """One tiny run per script from the shell, then everything that reads its outputs (in this process)."""
     full, part = tmp_path / "full", tmp_path / "part"
     full.mkdir(), part.mkdir()
     proc = run_script(script, [*TINY, "--env-id", "FetchReach-v2", "--n-epochs", "2"], full)
@@ -87,10 +93,10 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
     assert not list(run_dir.glob("*.tmp"))
 
     # resume after epoch 1 ends with the same progress.csv as the uninterrupted run
-    proc = run_script(script, [*TINY, "--n-epochs", "1"], part)
+    proc = run_in_process(script, [*TINY, "--n-epochs", "1"], part)
     assert proc.returncode == 0, proc.stderr[-3000:]
     part_dir = only_run_dir(part)
-    proc = run_script(script, ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
+    proc = run_in_process(script, ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
     assert proc.returncode == 0, proc.stderr[-3000:]
     resumed = read_progress(part_dir)
     assert len(resumed) == 2
@@ -98,19 +104,19 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
         assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
 
     # a finished checkpoint cannot be resumed to fewer epochs
-    proc = run_script(script, ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
+    proc = run_in_process(script, ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
     assert_clean_error(proc, "already finished 2 epochs")
 
     # truncated checkpoint and another script's file are refused with a message
     broken = tmp_path / "truncated.pt"
     broken.write_bytes((run_dir / "checkpoint.pt").read_bytes()[:5000])
-    assert_clean_error(run_script(script, ["--resume", broken], tmp_path, 120), "not a readable checkpoint")
+    assert_clean_error(run_in_process(script, ["--resume", broken], tmp_path), "not a readable checkpoint")
     foreign = tmp_path / "foreign.pt"
     torch.save({"script": "something_else"}, foreign)
-    assert_clean_error(run_script(script, ["--resume", foreign], tmp_path, 120), f"not written by {script}.py")
+    assert_clean_error(run_in_process(script, ["--resume", foreign], tmp_path), f"not written by {script}.py")
 
     # evaluate a saved model: prints and logs a success rate, trains nothing
-    proc = run_script(script, ["--evaluate", run_dir / "best_model.pt", "--n-test-rollouts", "6"], tmp_path)
+    proc = run_in_process(script, ["--evaluate", run_dir / "best_model.pt", "--n-test-rollouts", "6"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "success_rate" in proc.stdout
     evals = list((tmp_path / "runs").glob("*__eval__*/evaluation.csv"))
@@ -119,10 +125,11 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
 
 @pytest.mark.parametrize("script", RL_SCRIPTS)
 def test_same_seed_same_numbers(script, tmp_path):
+    """Run a from the shell, b and c in this process: b equals a also after other code has run here."""
     columns = {}
-    for name, seed in [("a", 7), ("b", 7), ("c", 8)]:
+    for name, seed, run in [("a", 7, run_script), ("b", 7, run_in_process), ("c", 8, run_in_process)]:
         (tmp_path / name).mkdir()
-        proc = run_script(script, [*TINY, "--n-epochs", "2", "--seed", seed], tmp_path / name)
+        proc = run(script, [*TINY, "--n-epochs", "2", "--seed", seed], tmp_path / name)
         assert proc.returncode == 0, proc.stderr[-3000:]
         rows = read_progress(only_run_dir(tmp_path / name))
         columns[name] = [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
@@ -146,7 +153,7 @@ def test_save_is_atomic_under_a_crash(tmp_path, monkeypatch):
 
 
 def test_non_finite_loss_stops_with_message(tmp_path):
-    proc = run_script("gcqs", [*TINY, "--n-epochs", "1", "--critic-lr", "1e30", "--n-batches", "20"], tmp_path)
+    proc = run_in_process("gcqs", [*TINY, "--n-epochs", "1", "--critic-lr", "1e30", "--n-batches", "20"], tmp_path)
     assert_clean_error(proc, "non-finite", "epoch 1")
 
 
@@ -188,7 +195,7 @@ def test_step2_raw_goals_changes_the_run(tmp_path):
     for name, extra in (("normalised", []), ("raw", ["--step2-raw-goals"])):
         cwd = tmp_path / name
         cwd.mkdir()
-        proc = run_script("gcqs", [*TINY, "--n-epochs", "1", "--seed", "3", *extra], cwd, timeout=300)
+        proc = run_in_process("gcqs", [*TINY, "--n-epochs", "1", "--seed", "3", *extra], cwd)
         assert proc.returncode == 0, proc.stderr[-2000:]
         rows[name] = read_progress(only_run_dir(cwd))[-1]
     assert np.isfinite(float(rows["raw"]["kl"])) and np.isfinite(float(rows["raw"]["kl_loss"]))

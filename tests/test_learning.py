@@ -17,17 +17,19 @@ def default_prior_is_float32():
     return load("gcqs").resolve_prior_dtype("auto", torch.device("cpu")) == torch.float32
 
 
+# Each script's defaults. `--bc-action sample` (the public code's BC term) is not run here: at about
+# 4x a baseline's time it was the suite's costliest case; what it changes, the gradient on sigma,
+# is checked in test_gcqs_update.py.
 CASES = [(script, []) for script in RL_SCRIPTS]
 if "gcqs" in RL_SCRIPTS:
     if not default_prior_is_float32():  # the prior in float32 too; where auto is float32 the default case is that run
         CASES.append(("gcqs", ["--prior-dtype", "float32"]))
-    CASES.append(("gcqs", ["--bc-action", "sample"]))  # the public code's BC term, no longer the default
 
 
-# The budget is the epochs; the wall-clock limit only catches a hang. It is far above 3x the slowest
-# case measured here with a float32 prior (docs/speed.md, "Test suite"), so a machine without
-# bf16 and with a training run beside it still finishes.
-HANG_S = 1200
+# The budget is the epochs; the wall-clock limit only catches a hang. It is over 5x the slowest case
+# measured with a float32 prior (docs/speed.md, "Test suite": gcqs, 544 s beside two training runs
+# on a slow 2-core EPYC), so such a machine still finishes.
+HANG_S = 3000
 
 
 @pytest.mark.parametrize("script, extra", CASES)

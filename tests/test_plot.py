@@ -52,7 +52,8 @@ def make_results(tmp_path):
 def test_threshold_table_and_missing_runs(tmp_path, capsys):
     results = make_results(tmp_path)
     args = plot.Args(results=str(results), scripts=("gcqs", "ddpg_her", "wgcsl"), seeds=(1, 2),
-                     expected=("blocks1:4", "blocks13:2"), thresholds=(0.3, 0.45, 0.6), out=str(tmp_path / "fig"))
+                     expected=("blocks1:4", "blocks13:2"), thresholds=(0.3, 0.45, 0.6), out=str(tmp_path / "fig"),
+                     ablations=None, subgoal_readings=False)  # not the repository's own ablation runs
     table, notes = plot.main(args)
     rows = {(p, s): (n, e, reached, per_seed) for p, s, n, e, reached, per_seed in table}
     # gcqs, blocks1: mean 0.1, 0.3, 0.4, 0.6 -> 0.3 at epoch 2, 0.45 and 0.6 at epoch 4

@@ -1,6 +1,8 @@
 """Property tests of the pieces every algorithm script carries its own copy of: the `future`
 relabeller, the normaliser and the episode replay buffer. Parametrised over the scripts so that
 a fix in one twin that the others miss fails here."""
+from functools import lru_cache
+
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
@@ -147,6 +149,7 @@ def test_env_seeds_do_not_overlap(script):
 # Pieces that several scripts carry identically sit under a heading comment "# Shared by a.py, b.py"
 # naming those scripts; the group runs to the next heading, a "# This file's own" line, a section rule
 # ("# ---" or "# ===") or the `if __name__` line.
+@lru_cache(maxsize=None)  # each file is parsed once, not once per piece of every other file
 def shared_groups(name):
     """{(files named by the heading, piece name): source} of every top-level def, class and
     assignment inside a "# Shared by" group of `name`.py."""

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY, load, only_run_dir, read_progress, run_script
+from conftest import TINY, load, only_run_dir, read_progress, run_in_process
 
 gcqs = load("gcqs")
 am = load("antmaze_gcqs")
@@ -284,14 +284,15 @@ def test_antmaze_draws_k_from_the_allowed_only():
 
 @pytest.mark.parametrize("mode", ["future", "ahead"])
 def test_resume_equals_uninterrupted_run(mode, tmp_path):
+    """The three runs in this process (the script's `__main__` line); test_cli.py runs them from the shell."""
     flags = [*TINY, "--env-id", "FetchPush-v4", "--subgoals", mode]
     (tmp_path / "full").mkdir(), (tmp_path / "part").mkdir()
-    proc = run_script("gcqs", [*flags, "--n-epochs", "2"], tmp_path / "full")
+    proc = run_in_process("gcqs", [*flags, "--n-epochs", "2"], tmp_path / "full")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    proc = run_script("gcqs", [*flags, "--n-epochs", "1"], tmp_path / "part")
+    proc = run_in_process("gcqs", [*flags, "--n-epochs", "1"], tmp_path / "part")
     assert proc.returncode == 0, proc.stderr[-3000:]
     part = only_run_dir(tmp_path / "part")
-    proc = run_script("gcqs", ["--resume", part / "checkpoint.pt", "--n-epochs", "2"], tmp_path / "part")
+    proc = run_in_process("gcqs", ["--resume", part / "checkpoint.pt", "--n-epochs", "2"], tmp_path / "part")
     assert proc.returncode == 0, proc.stderr[-3000:]
     full = read_progress(only_run_dir(tmp_path / "full"))
     resumed = read_progress(part)
