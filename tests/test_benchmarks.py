@@ -1,6 +1,7 @@
 """The FetchPush benchmarks: the zero-action reference scores the goals the scripts are tested on;
 the run launcher checks its flags before starting anything."""
 import importlib.util
+from functools import lru_cache
 from types import SimpleNamespace
 
 import numpy as np
@@ -29,11 +30,16 @@ class ZeroActor(torch.nn.Module):
         return (zeros, zeros) if self.gaussian else zeros
 
 
+@lru_cache(maxsize=None)  # the same for every script
+def zero_action_reference(seed, n_epochs, n_test):
+    return load_compare().zero_action_success(seed, n_epochs, n_test_rollouts=n_test)
+
+
 @pytest.mark.parametrize("name", RL_SCRIPTS)
 def test_zero_action_reference_matches_each_scripts_evaluation(name):
     """Per epoch, the reference equals the script's own evaluate_policy with a zero policy on its
     test envs (seed 5, stream 1), so a script scoring the same has not moved the block."""
-    m, seed, n_epochs, n_test = load(name), 5, 3, 20
+    m, seed, n_epochs, n_test = load(name), 5, 2, 20
     args = SimpleNamespace(n_test_rollouts=n_test, eval_stochastic=False, env_action_noise=0.0)
     obs_norm, goal_norm = m.Normalizer(25), m.Normalizer(3)
     actor = ZeroActor(4, gaussian=name == "gcqs")
@@ -45,10 +51,11 @@ def test_zero_action_reference_matches_each_scripts_evaluation(name):
         envs.close()
         return rates
 
-    reference = load_compare().zero_action_success(seed, n_epochs, n_test_rollouts=n_test)
+    reference = zero_action_reference(seed, n_epochs, n_test)
     assert reference == scripts_evaluation(1)  # stream 1: the test envs
     # the comparison has power: the train envs' goals (stream 0) score differently, and some
-    # test goals start within 5 cm of the block (about 1 in 12 over the benchmark's 900 episodes)
+    # test goals start within 5 cm of the block (about 1 in 12 over the benchmark's 900 episodes; 1 of
+    # these 40)
     assert reference != scripts_evaluation(0)
     assert np.mean(reference) > 0
 

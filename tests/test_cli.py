@@ -70,7 +70,9 @@ def test_validate_args_rejects_gcqs_only(field, value, needle, capsys):
 
 @pytest.mark.parametrize("script", RL_SCRIPTS)
 def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
-    """One tiny run per script from the shell, then everything that reads its outputs (in this process)."""
+    """One tiny run per script from the shell, then everything that reads its outputs (in this process):
+    resume equals the uninterrupted run, the seed matters, checkpoints are refused with messages,
+    --evaluate logs the test figures."""
     full, part = tmp_path / "full", tmp_path / "part"
     full.mkdir(), part.mkdir()
     proc = run_script(script, [*TINY, "--env-id", "FetchReach-v2", "--n-epochs", "2"], full)
@@ -100,8 +102,15 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     resumed = read_progress(part_dir)
     assert len(resumed) == 2
-    for a, b in zip(rows, resumed):
+    for a, b in zip(rows, resumed):  # also: the same seed gives the same numbers, from the shell or not
         assert {k: v for k, v in a.items() if k not in TIMING} == {k: v for k, v in b.items() if k not in TIMING}
+
+    # another seed, other numbers
+    other = tmp_path / "other"
+    other.mkdir()
+    assert run_in_process(script, [*TINY, "--n-epochs", "1", "--seed", "8"], other).returncode == 0
+    first = read_progress(only_run_dir(other))[0]
+    assert {k: v for k, v in first.items() if k not in TIMING} != {k: v for k, v in rows[0].items() if k not in TIMING}
 
     # a finished checkpoint cannot be resumed to fewer epochs
     proc = run_in_process(script, ["--resume", part_dir / "checkpoint.pt", "--n-epochs", "2"], part)
@@ -121,20 +130,6 @@ def test_smoke_alias_checkpoint_resume_evaluate(script, tmp_path):
     assert "success_rate" in proc.stdout
     evals = list((tmp_path / "runs").glob("*__eval__*/evaluation.csv"))
     assert len(evals) == 1 and "FetchReach-v4,6," in evals[0].read_text()
-
-
-@pytest.mark.parametrize("script", RL_SCRIPTS)
-def test_same_seed_same_numbers(script, tmp_path):
-    """Run a from the shell, b and c in this process: b equals a also after other code has run here."""
-    columns = {}
-    for name, seed, run in [("a", 7, run_script), ("b", 7, run_in_process), ("c", 8, run_in_process)]:
-        (tmp_path / name).mkdir()
-        proc = run(script, [*TINY, "--n-epochs", "2", "--seed", seed], tmp_path / name)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        rows = read_progress(only_run_dir(tmp_path / name))
-        columns[name] = [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
-    assert columns["a"] == columns["b"]
-    assert columns["a"] != columns["c"]  # the seed matters
 
 
 def test_save_is_atomic_under_a_crash(tmp_path, monkeypatch):

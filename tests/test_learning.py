@@ -1,5 +1,8 @@
 """Learning thresholds: each script reaches >= 0.9 test success on FetchReach-v4 in a small budget
-(about a minute here; a random policy scores about 0.1, and a broken update stays near it)."""
+(a few minutes here; a random policy scores about 0.1, and a broken update stays near it)."""
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import pytest
 
 import torch
@@ -32,10 +35,28 @@ if "gcqs" in RL_SCRIPTS:
 HANG_S = 3000
 
 
+@pytest.fixture(scope="module")
+def learning_runs(request, tmp_path_factory):
+    """The selected cases' runs, started together, one per core with one torch thread each, the
+    longest first: they are independent processes, so on 2 cores the wall time is about the gcqs
+    run's instead of the sum of all three."""
+    selected = [tuple(item.callspec.params[k] for k in ("script", "extra")) for item in request.session.items
+                if getattr(item, "originalname", None) == "test_fetch_reach_learns"]
+    selected.sort(key=lambda case: case[0] != "gcqs")  # the gcqs cases take about 3x a baseline's time
+
+    def run(script, extra):
+        cwd = tmp_path_factory.mktemp(script)
+        return run_script(script, BUDGET + extra, cwd, timeout=HANG_S, env={"OMP_NUM_THREADS": "1"}), cwd
+
+    pool = ThreadPoolExecutor(max_workers=max(1, min(len(selected), os.cpu_count() or 1)))
+    yield {(script, tuple(extra)): pool.submit(run, script, extra) for script, extra in selected}
+    pool.shutdown(wait=True)
+
+
 @pytest.mark.parametrize("script, extra", CASES)
-def test_fetch_reach_learns(script, extra, tmp_path):
-    proc = run_script(script, BUDGET + extra, tmp_path, timeout=HANG_S)
+def test_fetch_reach_learns(script, extra, learning_runs):
+    proc, cwd = learning_runs[(script, tuple(extra))].result()
     assert proc.returncode == 0, proc.stderr[-3000:]
-    success = [float(r["success_rate"]) for r in read_progress(only_run_dir(tmp_path))]
+    success = [float(r["success_rate"]) for r in read_progress(only_run_dir(cwd))]
     assert len(success) == 8
     assert max(success) >= 0.9, success
