@@ -40,8 +40,8 @@ def load(name):
     return module
 
 
-def run_script(name, args, cwd, timeout=600, env=None):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+def run_script(name, args, cwd, timeout=600):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     args = with_prior_dtype(name, args)
     return subprocess.run([sys.executable, str(ROOT / f"{name}.py"), *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, env=env)

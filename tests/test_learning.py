@@ -1,8 +1,5 @@
 """Learning thresholds: each script reaches >= 0.9 test success on FetchReach-v4 in a small budget
 (a few minutes here; a random policy scores about 0.1, and a broken update stays near it)."""
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import pytest
 
 import torch
@@ -20,13 +17,16 @@ def default_prior_is_float32():
     return load("gcqs").resolve_prior_dtype("auto", torch.device("cpu")) == torch.float32
 
 
-# Each script's defaults. `--bc-action sample` (the public code's BC term) is not run here: at about
-# 4x a baseline's time it was the suite's costliest case; what it changes, the gradient on sigma,
-# is checked in test_gcqs_update.py.
-CASES = [(script, []) for script in RL_SCRIPTS]
+# Each script's defaults, except that gcqs takes a quarter of each episode's achieved goals as Eq. (14)'s
+# subgoals (`--subgoal-fraction`, D.1): the prior's rows are most of its update, and with all of them the
+# case took 318 s of a 1,240 s suite on a slow 2-core EPYC, 152 s with a quarter (max test success at
+# seed 3: 0.95 with all, 1.0 with a quarter). Every line of the update still runs. `--bc-action sample` (the public code's BC term)
+# is not run here either: what it changes, the gradient on sigma, is checked in test_gcqs_update.py.
+GCQS = ["--subgoal-fraction", "0.25"]
+CASES = [(script, GCQS if script == "gcqs" else []) for script in RL_SCRIPTS]
 if "gcqs" in RL_SCRIPTS:
     if not default_prior_is_float32():  # the prior in float32 too; where auto is float32 the default case is that run
-        CASES.append(("gcqs", ["--prior-dtype", "float32"]))
+        CASES.append(("gcqs", [*GCQS, "--prior-dtype", "float32"]))
 
 
 # The budget is the epochs; the wall-clock limit only catches a hang. It is over 5x the slowest case
@@ -35,28 +35,10 @@ if "gcqs" in RL_SCRIPTS:
 HANG_S = 3000
 
 
-@pytest.fixture(scope="module")
-def learning_runs(request, tmp_path_factory):
-    """The selected cases' runs, started together, one per core with one torch thread each, the
-    longest first: they are independent processes, so on 2 cores the wall time is about the gcqs
-    run's instead of the sum of all three."""
-    selected = [tuple(item.callspec.params[k] for k in ("script", "extra")) for item in request.session.items
-                if getattr(item, "originalname", None) == "test_fetch_reach_learns"]
-    selected.sort(key=lambda case: case[0] != "gcqs")  # the gcqs cases take about 3x a baseline's time
-
-    def run(script, extra):
-        cwd = tmp_path_factory.mktemp(script)
-        return run_script(script, BUDGET + extra, cwd, timeout=HANG_S, env={"OMP_NUM_THREADS": "1"}), cwd
-
-    pool = ThreadPoolExecutor(max_workers=max(1, min(len(selected), os.cpu_count() or 1)))
-    yield {(script, tuple(extra)): pool.submit(run, script, extra) for script, extra in selected}
-    pool.shutdown(wait=True)
-
-
 @pytest.mark.parametrize("script, extra", CASES)
-def test_fetch_reach_learns(script, extra, learning_runs):
-    proc, cwd = learning_runs[(script, tuple(extra))].result()
+def test_fetch_reach_learns(script, extra, tmp_path):
+    proc = run_script(script, BUDGET + extra, tmp_path, timeout=HANG_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    success = [float(r["success_rate"]) for r in read_progress(only_run_dir(cwd))]
+    success = [float(r["success_rate"]) for r in read_progress(only_run_dir(tmp_path))]
     assert len(success) == 8
     assert max(success) >= 0.9, success
