@@ -19,7 +19,7 @@ def default_prior_is_float32():
 
 # Each script's defaults, except that gcqs takes a quarter of each episode's achieved goals as Eq. (14)'s
 # subgoals (`--subgoal-fraction`, D.1): the prior's rows are most of its update, and with all of them the
-# case took 318 s of a 1,240 s suite on a slow 2-core EPYC, 152 s with a quarter (max test success at
+# case took 319 s of a 1,240 s suite on a slow 2-core EPYC, 152 s with a quarter (max test success at
 # seed 3: 0.95 with all, 1.0 with a quarter). Every line of the update still runs. `--bc-action sample` (the public code's BC term)
 # is not run here either: what it changes, the gradient on sigma, is checked in test_gcqs_update.py.
 GCQS = ["--subgoal-fraction", "0.25"]
@@ -30,7 +30,7 @@ if "gcqs" in RL_SCRIPTS:
 
 
 # The budget is the epochs; the wall-clock limit only catches a hang. It is over 5x the slowest case
-# measured with a float32 prior (docs/speed.md, "Test suite": gcqs, 544 s beside two training runs
+# measured with a float32 prior (docs/speed.md, "Test suite": gcqs, 545 s beside two training runs
 # on a slow 2-core EPYC), so such a machine still finishes.
 HANG_S = 3000
 
