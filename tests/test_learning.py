@@ -18,10 +18,11 @@ def default_prior_is_float32():
 
 
 # Each script's defaults, except that gcqs takes a quarter of each episode's achieved goals as Eq. (14)'s
-# subgoals (`--subgoal-fraction`, D.1): the prior's rows are most of its update, and with all of them the
-# case took 319 s of a 1,240 s suite on a slow 2-core EPYC, 152 s with a quarter (max test success at
-# seed 3: 0.95 with all, 1.0 with a quarter). Every line of the update still runs. `--bc-action sample` (the public code's BC term)
-# is not run here either: what it changes, the gradient on sigma, is checked in test_gcqs_update.py.
+# subgoals (`--subgoal-fraction`, D.1), so its default fraction 1.0 is not learning-tested here: the
+# prior's rows are most of its update, and with all of them the case took 319 s of a 1,240 s suite on a
+# slow 2-core EPYC, 152 s with a quarter (max test success at seed 3: 0.95 with all, 1.0 with a quarter).
+# Every line of the update still runs. `--bc-action sample` (the public code's BC term) is not run here
+# either: what it changes, the gradient on sigma, is checked in test_gcqs_update.py.
 GCQS = ["--subgoal-fraction", "0.25"]
 CASES = [(script, GCQS if script == "gcqs" else []) for script in RL_SCRIPTS]
 if "gcqs" in RL_SCRIPTS:
