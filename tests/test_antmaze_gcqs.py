@@ -581,7 +581,7 @@ def test_distance_evaluation_columns_and_independence(tmp_path):
     on, off = tmp_path / "on", tmp_path / "off"
     on.mkdir(), off.mkdir()
     fixed = [*TINY, "--n-epochs", "1", "--train-start", "fixed"]
-    proc = run_script("antmaze_gcqs", fixed, on)
+    proc = run_in_process("antmaze_gcqs", fixed, on)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "success by path cell, nearest first:" in proc.stdout
     assert run_in_process("antmaze_gcqs", [*fixed, "--distance-episodes", "0"], off).returncode == 0

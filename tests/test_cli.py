@@ -225,6 +225,6 @@ def test_ctrl_c_ends_with_one_line_naming_the_checkpoint(script, tmp_path):
     command = line.split("continue with: ")[1].split()
     assert command[:4] == ["python", f"{script}.py", "--resume", f"runs/{ckpt.parent.name}/checkpoint.pt"]
     done = torch.load(ckpt, weights_only=True)["epoch"]
-    proc = run_script(script, [*command[2:4], "--n-epochs", str(done + 1)], tmp_path)
+    proc = run_in_process(script, [*command[2:4], "--n-epochs", str(done + 1)], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(read_progress(ckpt.parent)) == done + 1

@@ -10,7 +10,8 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, TINY, TWIN_SCRIPTS, only_run_dir, read_progress, run_torchrun, with_prior_dtype
+from conftest import (ROOT, TINY, TWIN_SCRIPTS, only_run_dir, read_progress, run_in_process, run_torchrun,
+                      with_prior_dtype)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DUMP = os.path.join(HERE, "torchrun_dump.py")
@@ -63,11 +64,13 @@ def without_timing(rows):
     return [{k: v for k, v in row.items() if k not in TIMING} for row in rows]
 
 
-@pytest.mark.parametrize("script", TWIN_SCRIPTS)
-def test_distributed_pieces_on_two_ranks(script, tmp_path):
-    proc = run_torchrun(os.path.join(HERE, "torchrun_pieces.py"), [ROOT / f"{script}.py"], tmp_path, timeout=120)
+def test_distributed_pieces_on_two_ranks(tmp_path):
+    """Every twin script's pieces, one script after the other in one launch (a torchrun start is about 10 s here)."""
+    scripts = [ROOT / f"{script}.py" for script in TWIN_SCRIPTS]
+    proc = run_torchrun(os.path.join(HERE, "torchrun_pieces.py"), scripts, tmp_path, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stderr.count("all checks passed") == 2
+    for script in TWIN_SCRIPTS:
+        assert proc.stderr.count(f": {script}: all checks passed") == 2, proc.stderr[-3000:]
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +119,7 @@ def test_resume_under_torchrun_equals_uninterrupted(two_workers, tmp_path):
 
 def test_resume_with_another_world_size_is_a_clear_error(two_workers, tmp_path):
     run_dir, _ = two_workers
-    proc = subprocess.run([sys.executable, ROOT / "gcqs.py", "--resume", run_dir / "checkpoint.pt", "--n-epochs", "3"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    proc = run_in_process("gcqs", ["--resume", run_dir / "checkpoint.pt", "--n-epochs", "3"], tmp_path)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "written by 2 worker(s)" in proc.stderr and "torchrun --nproc-per-node 2" in proc.stderr
 
