@@ -277,7 +277,10 @@ def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start
             distance = 1.1 * (CELL_SIZE * len(walls)) / 2 / math.tan(math.radians(22.5))
             kwargs.update(render_mode="rgb_array", width=width, height=height, default_camera_config={
                 "lookat": np.zeros(3), "distance": distance, "elevation": -90.0, "azimuth": 90.0})
-        return AntPositionObservation(gym.make("AntMaze_UMaze-v5", **kwargs))
+        env = gym.make("AntMaze_UMaze-v5", **kwargs)
+        # gymnasium-robotics writes the maze's model to /tmp/ant_maze<time>.xml and never removes it; MuJoCo has read it
+        os.remove(env.unwrapped.tmp_xml_file_path)
+        return AntPositionObservation(env)
 
     return thunk
 

@@ -3,6 +3,7 @@ gcqs.py's pieces, and the script as a user runs it (tiny runs, resume, evaluate,
 import ast
 import json
 import math
+import os
 import tracemalloc
 from collections import deque
 
@@ -60,6 +61,7 @@ def test_layout_builds_resets_at_start_and_steps(maze):
     blocks = [base.model.geom(i).name for i in range(base.model.ngeom) if base.model.geom(i).name.startswith("block_")]
     assert len(blocks) == sum(map(sum, walls))  # one MuJoCo box per wall cell
     assert (base.continuing_task, base.reset_target) == (True, False)
+    assert base.tmp_xml_file_path.endswith(".xml") and not os.path.exists(base.tmp_xml_file_path)  # no file left
     ob, _ = envs.reset(options=am.start_to_goal_options(maze))
     assert ob["observation"].shape == (2, 29)
     np.testing.assert_array_equal(ob["observation"][:, :2], ob["achieved_goal"])  # x, y first
@@ -82,6 +84,7 @@ def test_episode_lengths_and_observations():
     assert envs.envs[0].spec.max_episode_steps == 3
     envs.close()
     default = gym.make("AntMaze_UMaze-v5")
+    os.remove(default.unwrapped.tmp_xml_file_path)
     assert default.unwrapped.continuing_task and not default.unwrapped.reset_target  # gymnasium's own defaults
     default.close()
 
@@ -146,6 +149,7 @@ def test_goal_stays_fixed_after_it_is_reached():
     # gymnasium's other setting draws a new goal the moment the old one is reached
     moving = gym.make("AntMaze_UMaze-v5", maze_map=am.maze_cells("U")[0], continuing_task=True,
                       reset_target=True, include_cfrc_ext_in_observation=False)
+    os.remove(moving.unwrapped.tmp_xml_file_path)
     ob, _ = moving.reset(seed=0, options=am.start_to_goal_options("U"))
     first = ob["desired_goal"].copy()
     teleport(moving, first)
