@@ -1,7 +1,7 @@
 """Check each given script's torchrun pieces on the ranks of a real process group (gloo), one script
 after the other in one launch. The group is joined once, by the first script's `init_distributed` (the
 function is one of the pieces the scripts share byte for byte, tests/test_shared_pieces.py; a second
-group in the same processes could read the first one's stale rendezvous keys), and left at the end.
+group made in the same processes after the first was destroyed failed to connect), and left at the end.
 Each rank can rebuild every rank's data from its seed, so each checks the collective results against
 the single-process answer itself; exit 0 means every check passed on this rank.
 Used by tests/test_torchrun.py: torchrun --nproc-per-node 2 torchrun_pieces.py SCRIPT.py [SCRIPT.py ...]"""
