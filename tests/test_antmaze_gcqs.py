@@ -731,3 +731,81 @@ def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     figure = tmp_path / "cells.png"
     levels.draw([str(run)], (), str(cache), False, settings, str(figure))  # no saved model: these settings
     assert figure.stat().st_size > 10_000
+
+
+def load_diagnose():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("antmaze_diagnose", ROOT / "benchmarks" / "antmaze_diagnose.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class TwinQuadratic(torch.nn.Module):
+    """Q1 = -|a - c|^2 and Q2 = Q1 + 1, so the min over the twins (what the actor steps read) is Q1."""
+
+    def forward(self, x, a):
+        q = -((a - 0.1) ** 2).sum(-1)
+        return torch.stack([q + 1.0, q])
+
+
+def test_diagnose_action_sensitivity_against_closed_form():
+    """benchmarks/antmaze_diagnose.py on a critic known in closed form: Q = -|a - 0.1|^2 over 8 action dims."""
+    d, A = load_diagnose(), 8
+    a_policy = torch.full((2, A), 0.1)
+    a_policy[1] = 0.6  # state 1: 0.5 off the optimum in every dimension
+    out = d.action_sensitivity(TwinQuadratic(), torch.zeros(2, 3), a_policy, 40_000, torch.Generator().manual_seed(0))
+    # a ~ U[-1, 1]: E (a - c)^2 = 1/3 + c^2, Var (a - c)^2 = 4/45 + 4 c^2 / 3, summed over independent dimensions
+    np.testing.assert_allclose(out["q_random_mean"], -A * (1 / 3 + 0.01), rtol=0.01)
+    np.testing.assert_allclose(out["q_random_std"], math.sqrt(A * (4 / 45 + 4 * 0.01 / 3)), rtol=0.02)
+    np.testing.assert_allclose(out["q_policy"], [0.0, -A * 0.25], atol=1e-6)  # the min twin, not the other
+    np.testing.assert_allclose(out["grad_q_norm"], [0.0, 2 * 0.5 * math.sqrt(A)], atol=1e-5)
+    assert out["policy_beats_random"][0] == 1.0  # the optimum beats every random action
+    a = np.random.default_rng(1).uniform(-1, 1, (400_000, A))
+    share = (((a - 0.1) ** 2).sum(1) > A * 0.25).mean()  # random actions farther from c than the policy's
+    assert abs(float(out["policy_beats_random"][1]) - share) < 0.01 and 0.6 < share < 0.95
+    assert out["q_random_range"][0] > 2 * out["q_random_std"][0]
+    bins = d.by_distance({"q_policy": torch.tensor([1.0, 2.0, 4.0, 8.0])}, torch.tensor([0.1, 0.5, 0.6, 9.0]), (0.45, 1.0))
+    assert {k: (v["n"], v.get("q_policy")) for k, v in bins.items()} == {
+        "0-0.45": (1, 1.0), "0.45-1": (2, 3.0), "1-inf": (1, 8.0)}
+
+
+def test_diagnose_realised_return_and_target_lag():
+    d = load_diagnose()
+    ag = np.array([[0.0, 0.2, 1.0, 1.05, 0.3]])[..., None]  # one episode, T = 4, 1-d goals
+    reward = lambda a, g, info: am.sparse_reward(a, g, 0.1)  # noqa: E731
+    # from t = 0: r = -1, 0, 0, -1 at ag[1..4] -> -1 + 0.5^3 * (-1); from t = 2: 0, then -1 * 0.5
+    for t, expected in ((0, -1.125), (2, -0.5)):
+        got = d.realised_return(ag, np.array([[1.0]]), np.array([t]), 0.5, reward)
+        np.testing.assert_allclose(got, [expected])
+    # the target's soft updates, iterated by hand: online Q = y = -1 + gamma * Q'; Q' <- polyak Q' + (1 - polyak) Q
+    target, polyak, gamma = 0.0, 0.95, 0.98
+    for n in range(1, 301):
+        target = polyak * target + (1 - polyak) * (-1.0 + gamma * target)
+        if n in (1, 20, 60, 300):
+            assert d.target_lag_q(n, polyak, gamma) == pytest.approx(-1.0 + gamma * target, rel=1e-9)
+    assert d.target_lag_q(0, polyak, gamma) == -1.0 and d.target_lag_q(10**6, polyak, gamma) == pytest.approx(-50.0)
+
+
+def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
+    """The diagnosis of a tiny run's checkpoint: every sample in one distance bin, the target updates the run made,
+    both forces of the subgoal step; a missing file or a saved model without buffer stop with a clear message."""
+    d = load_diagnose()
+    monkeypatch.chdir(tmp_path)
+    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=32, n_test_rollouts=2,
+                    n_subgoals=8, distance_episodes=0, n_epochs=1))
+    run_dir = only_run_dir(tmp_path)
+    args = d.Args(str(run_dir / "checkpoint.pt"), batch_size=64, n_actions=4, noise_draws=2)
+    report = d.diagnose(d.load(args.checkpoint), args)
+    assert report["target_updates"] == 2 and report["T"] == 20  # 2 cycles x 1 block of 4 updates
+    assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.98))
+    assert report["edges"] == [2.5, 4.0, 8.0]  # the reward radius (the success radius, 2.5), then the AntMaze bins
+    for name in ("relabelled_goal", "desired_goal"):
+        part = report[name]
+        assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
+        assert -1.0 / (1 - 0.98) <= part["all"]["realised_return"] <= 0.0
+    assert report["desired_goal"]["all"]["n"] == 64 and "grad_beta_kl_norm" in report["desired_goal"]["all"]
+    for bad, needle in (("nothing.pt", "is not a file"), (str(run_dir / "best_model.pt"), "with its replay buffer")):
+        with pytest.raises(SystemExit, match=needle):
+            d.load(bad)

@@ -1,0 +1,262 @@
+"""Does the critic tell actions apart? A diagnosis of a stored `antmaze_gcqs.py` run (a benchmark, not a test).
+Docs: docs/antmaze.md#what-the-critic-knows.
+
+Reads a `checkpoint.pt` of `antmaze_gcqs.py` (or of `gcqs.py`, for a run that learns, as a reference) and, on a
+minibatch drawn from its own replay buffer as training draws it (`make_batch`: relabelled goals g', the episode's
+desired goals g, the subgoals of Eq. 14), reports for the two inputs of Algorithm 1's actor steps, (s, g') of the Q-BC
+step and (s, g) of the subgoal step, overall and by the goal's distance from ag[t] (bins `--edges`):
+- the policy there: |tanh(mu)| and log-std;
+- the critic (min over its twins, as the actor steps use it): Q at the policy's action tanh(mu); over
+  `--n-actions` uniform random actions per state, the spread of Q (std, max - min) against the spread of Q from
+  state to state; the share of random actions the policy's action beats (0.5: no better than a random action);
+  the norm of dQ/da at tanh(mu);
+- at (s, g), the two forces on mu in the subgoal step (Eq. 15): |d(beta * KL)/d mu| and |d(-Q)/d mu|, each
+  averaged over `--noise-draws` antithetic pairs of draws of u, beside the norm of its standard error (what a force of zero would
+  show; not for a `--beta 0` run);
+- beside Q at the stored action, the discounted return the stored episode itself got for that goal from step t
+  (cut at its end): the exploration's own return, which a critic of a policy no better than it should not exceed
+  by much; and the Q of a goal never reached that the number of target updates allows (`target_lag_q`).
+A critic whose Q barely moves with the action gives the actor nothing to climb, whatever the BC term or the KL do.
+
+python benchmarks/antmaze_diagnose.py runs/AntMaze_U__antmaze_gcqs__1__.../checkpoint.pt --out diag.json
+"""
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import antmaze_gcqs as am  # noqa: E402
+import gcqs  # noqa: E402
+
+EDGES = {"antmaze_gcqs": (1.0, 2.0, 4.0, 8.0), "gcqs": (0.05, 0.1, 0.2, 0.3)}  # the reward radius is added below
+
+
+@dataclass
+class Args:
+    checkpoint: tyro.conf.Positional[str]
+    """a `checkpoint.pt` of antmaze_gcqs.py or gcqs.py (it holds the replay buffer)"""
+    batch_size: int = 2048
+    """transitions drawn from the buffer (relabelled as in training)"""
+    n_actions: int = 64
+    """uniform random actions per state at which Q is read"""
+    edges: Optional[tuple[float, ...]] = None
+    """distance bins of the goal from ag[t] (default: the reward radius and 1, 2, 4, 8 for AntMaze, metres
+    0.05, 0.1, 0.2, 0.3 for FetchPush)"""
+    noise_draws: int = 32
+    """antithetic pairs of draws of u per state over which the subgoal step's gradients are averaged"""
+    seed: int = 0
+    """seed of the minibatch draw, the random actions and the sampled u"""
+    out: Optional[str] = None
+    """write the report here as JSON"""
+
+
+def q_min(critic, x, a):
+    """The critic as the actor steps read it: min over its twins, (B,)."""
+    return critic(x, a).min(0).values
+
+
+def action_sensitivity(critic, x, a_policy, n_actions, generator):
+    """Per state: Q at the policy's action, the spread of Q over `n_actions` uniform random actions, the share of
+    them that Q ranks below the policy's action, and |dQ/da| at it. x (B, in), a_policy (B, A) -> dict of (B,)."""
+    B, A = a_policy.shape
+    a = a_policy.detach().clone().requires_grad_(True)
+    q_policy = q_min(critic, x, a)
+    (dq,) = torch.autograd.grad(q_policy.sum(), a)
+    with torch.no_grad():
+        a_random = torch.rand(B, n_actions, A, generator=generator) * 2 - 1
+        q_random = q_min(critic, x.repeat_interleave(n_actions, 0), a_random.reshape(B * n_actions, A))
+        q_random = q_random.reshape(B, n_actions)
+    q_policy = q_policy.detach()
+    return {"q_policy": q_policy, "q_random_mean": q_random.mean(1), "q_random_std": q_random.std(1),
+            "q_random_range": q_random.max(1).values - q_random.min(1).values,
+            "policy_beats_random": (q_random < q_policy[:, None]).float().mean(1), "grad_q_norm": dq.norm(dim=1)}
+
+
+def summary(values, mask=None):
+    """Means over the states in `mask` of each per-state value, with n and the spread of Q over states."""
+    mask = torch.ones_like(next(iter(values.values())), dtype=torch.bool) if mask is None else mask
+    out = {"n": int(mask.sum())}
+    if out["n"] == 0:
+        return out
+    out.update({key: float(value[mask].mean()) for key, value in values.items()})
+    out["q_policy_std_over_states"] = float(values["q_policy"][mask].std()) if out["n"] > 1 else 0.0
+    return out
+
+
+def by_distance(values, distance, edges):
+    """`summary` per bin [0, e1), [e1, e2), ..., [e_last, inf) of `distance` (B,)."""
+    bounds = (0.0, *edges, float("inf"))
+    return {f"{lo:g}-{hi:g}": summary(values, (distance >= lo) & (distance < hi)) for lo, hi in zip(bounds, bounds[1:])}
+
+
+def realised_return(ag, goal, t, gamma, compute_reward):
+    """The discounted return the stored episode itself collected from step t for `goal`: sum over k = t..T-1 of
+    gamma^(k - t) * r(ag[k + 1], goal), cut at the episode's end T. ag (B, T+1, goal_dim), goal (B, goal_dim)."""
+    B, T = len(goal), ag.shape[1] - 1
+    reward = compute_reward(ag[:, 1:].reshape(B * T, -1), np.repeat(goal, T, axis=0), {}).reshape(B, T)
+    k = np.arange(T)[None, :] - t[:, None]
+    return (np.where(k >= 0, gamma ** np.maximum(k, 0), 0.0) * reward).sum(1)
+
+
+def target_lag_q(n_target_updates, polyak, gamma):
+    """Q of a goal never reached (r = -1 every step; the fixed point -1 / (1 - gamma)) after n soft updates of the
+    target, when the online critic fits its target y = -1 + gamma * Q' exactly between them:
+    Q'_n = -(1 - (1 - (1 - polyak) (1 - gamma))^n) / (1 - gamma), and Q = -1 + gamma * Q'_n. The critic cannot be
+    more pessimistic than this, whatever its data: its far values are set by how often the target moves."""
+    target = -(1.0 - (1.0 - (1.0 - polyak) * (1.0 - gamma)) ** n_target_updates) / (1.0 - gamma)
+    return -1.0 + gamma * target
+
+
+def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noise_draws, generator):
+    """The subgoal step's pull on mu per state at (s, g), u = mu + sigma * eps as there: the norms of d(beta * KL)/d mu
+    and d(-Q)/d mu averaged over `noise_draws` antithetic pairs (eps, -eps), and of their standard errors (the norm a pull of zero
+    would show: one draw is mostly noise, with sigma near 1 about beta * sqrt(act_dim) whatever the prior)."""
+    x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
+    with torch.no_grad():
+        mu0, log_std = actor(x_g)
+    row_sample = subgoals["row_sample"]
+    x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)
+    with torch.no_grad():
+        prior_mu, prior_log_std = module.prior_forward(actor_target, x_sg, torch.float32, 4096)
+    sums = {name: [torch.zeros_like(mu0), torch.zeros_like(mu0)] for name in ("beta_kl", "neg_q")}
+    kl_mean = torch.zeros(len(mu0))
+    for _ in range(noise_draws):
+        eps = torch.randn(mu0.shape, generator=generator)
+        grads = {"beta_kl": 0.0, "neg_q": 0.0}
+        for sign in (1.0, -1.0):  # an antithetic pair: the part of each gradient linear in eps cancels
+            mu = mu0.clone().requires_grad_(True)
+            u = mu + log_std.exp() * sign * eps
+            kl = module.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])
+            kl = torch.where(subgoals["has_prior"], kl, 0.0)
+            grads["beta_kl"] = grads["beta_kl"] + torch.autograd.grad((beta * kl).sum(), mu)[0] / 2
+            grads["neg_q"] = grads["neg_q"] + torch.autograd.grad(-q_min(critic, x_g, torch.tanh(u)).sum(), mu)[0] / 2
+            kl_mean += kl.detach() / (2 * noise_draws)
+        for name, grad in grads.items():
+            sums[name][0] += grad
+            sums[name][1] += grad ** 2
+    out = {"kl": kl_mean}
+    for name, (total, squares) in sums.items():
+        mean = total / noise_draws
+        variance = (squares / noise_draws - mean ** 2).clamp(min=0) * noise_draws / max(noise_draws - 1, 1)
+        out[f"grad_{name}_norm"] = mean.norm(dim=1)
+        out[f"grad_{name}_noise_norm"] = (variance / noise_draws).sqrt().norm(dim=1)
+    return out
+
+
+def load(path):
+    if not os.path.isfile(path):
+        sys.exit(f"error: {path!r} is not a file (a checkpoint.pt of antmaze_gcqs.py or gcqs.py)")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    if not isinstance(ckpt, dict) or ckpt.get("script") not in EDGES or "buffer" not in ckpt:
+        sys.exit(f"error: {path!r} is not a checkpoint.pt of antmaze_gcqs.py or gcqs.py with its replay buffer "
+                 f"(found script={ckpt.get('script') if isinstance(ckpt, dict) else None!r}; best_model.pt has no buffer)")
+    return ckpt
+
+
+def diagnose(ckpt, args):
+    torch.manual_seed(args.seed)
+    generator, rng = torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed)
+    script, run_args = ckpt["script"], dict(ckpt["args"])
+    module = {"antmaze_gcqs": am, "gcqs": gcqs}[script]
+    shapes = {key: value.shape for key, value in ckpt["buffer"]["data"].items()}
+    T, obs_dim = shapes["obs"][1] - 1, shapes["obs"][2]
+    goal_dim, act_dim = shapes["ag"][2], shapes["actions"][2]
+    if script == "antmaze_gcqs":
+        radius = run_args.get("reward_radius") or run_args["success_radius"]
+        compute_reward = lambda ag, g, info: am.sparse_reward(ag, g, radius)  # noqa: E731
+    else:
+        env = gcqs.make_env(gcqs.resolve_env_id(run_args["env_id"]))()
+        compute_reward, radius = env.unwrapped.compute_reward, env.unwrapped.distance_threshold
+        env.close()
+    edges = args.edges if args.edges is not None else (radius, *[e for e in EDGES[script] if e > radius])
+    buffer = module.ReplayBuffer(ckpt["buffer"]["size"] * T, T, obs_dim, goal_dim, act_dim, run_args["subgoal_merge_tol"])
+    buffer.load_state_dict(ckpt["buffer"])
+    obs_norm, goal_norm = module.Normalizer(obs_dim), module.Normalizer(goal_dim)
+    obs_norm.load_state_dict(ckpt["obs_norm"]), goal_norm.load_state_dict(ckpt["goal_norm"])
+    nets = {name: (module.Actor if "actor" in name else module.Critic)(obs_dim, goal_dim, act_dim, run_args["hidden_dim"])
+            for name in ("actor", "actor_target", "critic")}
+    for name, net in nets.items():
+        net.load_state_dict(ckpt[name])
+        net.requires_grad_(False)
+    actor, critic = nets["actor"], nets["critic"]
+
+    data = buffer.episodes()
+    batch, subgoals, sample = module.make_batch(data, SimpleNamespace(**{"subgoals": "all", **run_args, "batch_size": args.batch_size}),
+                                                compute_reward, obs_norm, goal_norm, rng, "cpu")
+    ag_now = data["ag"][sample["ep"], sample["t"]]
+    report = {"script": script, "epoch": ckpt["epoch"], "env_steps": ckpt["env_steps"], "success_rate":
+              ckpt.get("success_rate"), "reward_radius": float(radius), "edges": list(edges), "batch_size":
+              args.batch_size, "n_actions": args.n_actions, "noise_draws": args.noise_draws, "T": T, "episodes_stored": int(len(data["ag"]))}
+    n_target = ckpt["updates"] // run_args["n_batches"]  # one soft update after each block of n_batches updates
+    report["target_updates"] = int(n_target)
+    report["q_unreached_at_target_lag"] = target_lag_q(n_target, run_args["polyak"], run_args["gamma"])
+    relabelled = torch.as_tensor(sample["offset"] > 0)
+    for name, goal, raw_goal, mask in (("relabelled_goal", batch["goal"], sample["goal"], relabelled),
+                                       ("desired_goal", batch["desired_goal"], sample["desired_goal"], None)):
+        x = torch.cat([batch["obs"], goal], -1)
+        with torch.no_grad():
+            mu, log_std = actor(x)
+        values = {"abs_action": torch.tanh(mu).abs().mean(1), "log_std": log_std.mean(1),
+                  **action_sensitivity(critic, x, torch.tanh(mu), args.n_actions, generator),
+                  "q_buffer_action": q_min(critic, x, batch["action"]),
+                  "realised_return": torch.as_tensor(realised_return(
+                      data["ag"][sample["ep"]], raw_goal, sample["t"], run_args["gamma"], compute_reward))}
+        if name == "desired_goal" and run_args["beta"] > 0:
+            values.update(step2_forces(actor, nets["actor_target"], critic, batch, subgoals, module,
+                                       run_args["beta"], args.noise_draws, generator))
+        distance = torch.as_tensor(np.linalg.norm(raw_goal - ag_now, axis=-1))
+        mask = torch.ones(args.batch_size, dtype=torch.bool) if mask is None else mask
+        report[name] = {"all": summary(values, mask),
+                        "by_distance": by_distance({k: v[mask] for k, v in values.items()}, distance[mask], edges)}
+    return report
+
+
+def print_report(report):
+    print(f"{report['script']}, epoch {report['epoch']} ({report['env_steps']} env steps), test success "
+          f"{report['success_rate']}, reward radius {report['reward_radius']:g}; after {report['target_updates']} soft "
+          f"updates of the target, a goal never reached has Q >= {report['q_unreached_at_target_lag']:.2f}")
+    print("| goal | distance from ag[t] | n | \\|tanh(mu)\\| | log-std | Q at tanh(mu) | Q std over states | "
+          "Q std over random actions | Q max - min | policy beats random | \\|dQ/da\\| | Q at the stored action | "
+          "return the episode got |")
+    for name in ("relabelled_goal", "desired_goal"):
+        for label, row in [("all", report[name]["all"]), *report[name]["by_distance"].items()]:
+            if row["n"] == 0:
+                continue
+            print(f"| {name} | {label} | {row['n']} | {row['abs_action']:.3f} | {row['log_std']:.2f} | "
+                  f"{row['q_policy']:.2f} | {row['q_policy_std_over_states']:.3f} | {row['q_random_std']:.4f} | "
+                  f"{row['q_random_range']:.3f} | {row['policy_beats_random']:.2f} | {row['grad_q_norm']:.4f} | "
+                  f"{row['q_buffer_action']:.2f} | {row['realised_return']:.2f} |")
+    g = report["desired_goal"]["all"]
+    if "kl" not in g:
+        return
+    print(f"subgoal step at (s, g), over {report['noise_draws']} pairs of draws of u: |d(beta KL)/d mu| "
+          f"{g['grad_beta_kl_norm']:.4f} (noise {g['grad_beta_kl_noise_norm']:.4f}), |d(-Q)/d mu| "
+          f"{g['grad_neg_q_norm']:.4f} (noise {g['grad_neg_q_noise_norm']:.4f}), KL {g['kl']:.4f}")
+
+
+def main(args):
+    if args.batch_size < 2 or args.n_actions < 2 or args.noise_draws < 1:
+        sys.exit("error: --batch-size and --n-actions must be >= 2, --noise-draws >= 1")
+    if args.edges is not None and (any(e <= 0 for e in args.edges) or list(args.edges) != sorted(set(args.edges))):
+        sys.exit(f"error: --edges {args.edges}: give increasing positive distances, e.g. --edges 0.45 1 2 4 8")
+    report = diagnose(load(args.checkpoint), args)
+    report["command"] = "python " + " ".join(sys.argv)
+    report["torch_threads"] = torch.get_num_threads()
+    print_report(report)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
