@@ -155,7 +155,10 @@ def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noi
 def load(path):
     if not os.path.isfile(path):
         sys.exit(f"error: {path!r} is not a file (a checkpoint.pt of antmaze_gcqs.py or gcqs.py)")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:
+        sys.exit(f"error: {path!r} is not a readable checkpoint (truncated or not a torch file: {type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("script") not in EDGES or "buffer" not in ckpt:
         sys.exit(f"error: {path!r} is not a checkpoint.pt of antmaze_gcqs.py or gcqs.py with its replay buffer "
                  f"(found script={ckpt.get('script') if isinstance(ckpt, dict) else None!r}; best_model.pt has no buffer)")
