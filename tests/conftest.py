@@ -33,8 +33,8 @@ def with_prior_dtype(name, args):
 
 
 @lru_cache(maxsize=None)
-def load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
+def load(name):  # a script at the root ("gcqs") or a benchmark ("benchmarks/antmaze_diagnose")
+    spec = importlib.util.spec_from_file_location(name.rsplit("/", 1)[-1], ROOT / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

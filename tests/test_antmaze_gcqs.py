@@ -697,11 +697,7 @@ def test_capture_video_top_down(tmp_path):
 def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     """benchmarks/antmaze_levels.py: the zero-action and random-action levels of the script's own evaluation, once
     per setting (the cache answers the second time), and the success-against-path-cell figure of a run."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("antmaze_levels", ROOT / "benchmarks" / "antmaze_levels.py")
-    levels = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(levels)
+    levels = load("benchmarks/antmaze_levels")
     settings = levels.resolved({"maze": "u", "max_episode_steps": 10, "frame_skip": None, "success_radius": None,
                                 "distance_episodes": 2, "seed": 1})
     assert levels.key_of(settings) == "U T=10 frame_skip=10 radius=2.5 episodes=2 seed=1"
@@ -733,15 +729,6 @@ def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     assert figure.stat().st_size > 10_000
 
 
-def load_diagnose():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("antmaze_diagnose", ROOT / "benchmarks" / "antmaze_diagnose.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 class TwinQuadratic(torch.nn.Module):
     """Q1 = -|a - c|^2 and Q2 = Q1 + 1, so the min over the twins (what the actor steps read) is Q1."""
 
@@ -752,7 +739,7 @@ class TwinQuadratic(torch.nn.Module):
 
 def test_diagnose_action_sensitivity_against_closed_form():
     """benchmarks/antmaze_diagnose.py on a critic known in closed form: Q = -|a - 0.1|^2 over 8 action dims."""
-    d, A = load_diagnose(), 8
+    d, A = load("benchmarks/antmaze_diagnose"), 8
     a_policy = torch.full((2, A), 0.1)
     a_policy[1] = 0.6  # state 1: 0.5 off the optimum in every dimension
     out = d.action_sensitivity(TwinQuadratic(), torch.zeros(2, 3), a_policy, 40_000, torch.Generator().manual_seed(0))
@@ -772,7 +759,7 @@ def test_diagnose_action_sensitivity_against_closed_form():
 
 
 def test_diagnose_realised_return_and_target_lag():
-    d = load_diagnose()
+    d = load("benchmarks/antmaze_diagnose")
     ag = np.array([[0.0, 0.2, 1.0, 1.05, 0.3]])[..., None]  # one episode, T = 4, 1-d goals
     reward = lambda a, g, info: am.sparse_reward(a, g, 0.1)  # noqa: E731
     # from t = 0: r = -1, 0, 0, -1 at ag[1..4] -> -1 + 0.5^3 * (-1); from t = 2: 0, then -1 * 0.5
@@ -791,7 +778,7 @@ def test_diagnose_realised_return_and_target_lag():
 def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     """The diagnosis of a tiny run's checkpoint: every sample in one distance bin, the target updates the run made,
     both forces of the subgoal step; a missing file or a saved model without buffer stop with a clear message."""
-    d = load_diagnose()
+    d = load("benchmarks/antmaze_diagnose")
     monkeypatch.chdir(tmp_path)
     am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=32, n_test_rollouts=2,
                     n_subgoals=8, distance_episodes=0, n_epochs=1))
