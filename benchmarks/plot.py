@@ -580,9 +580,9 @@ def target_check(default, ddpg):
              + f"; seed-mean 0.6: {name} {fmt(a)}, ddpg_her {fmt(b)}")
     needs = sorted({s for summary in (default, ddpg) for s in TARGET_SEEDS if s not in summary["complete"]})
     who = "; ".join(f"{s['name']}: {g}" for s in (default, ddpg) if (g := _gaps(s, TARGET_SEEDS)))
-    if len(failed) > len(TARGET_SEEDS) - 4:
+    if needs and len(failed) > len(TARGET_SEEDS) - 4:
         lines.append(f"Status: **not met**, whatever the seeds still to come give ({facts})."
-                     + (f" The table still needs seeds {', '.join(map(str, needs))} ({who})." if needs else ""))
+                     f" The table still needs seeds {', '.join(map(str, needs))} ({who}).")
     elif needs:
         lines.append(f"Status: needs seeds {', '.join(map(str, needs))} ({who}). So far: {facts}.")
     else:

@@ -289,3 +289,11 @@ def test_subgoal_readings_five_seed_target(tmp_path):
         write_run(results / "blocks1" / f"ddpg_her_seed{seed}", [0.1] * 7 + [0.95] * 13)
     got = plot.plot_subgoal_readings(plot.load_results(results), loaded[1], None, out, default_reading="future")
     assert got["target"][-1].startswith("Status: **not met** (") and "0.6 part not met" in got["target"][-1]
+    # every seed in, 0.9 on 2 of 5 only: not met, with no seed left to wait for
+    for seed in (4, 5):
+        write_run(ablations / "blocks1" / f"gcqs-sgfuture_seed{seed}", [0.1] * 20)
+    got = plot.plot_subgoal_readings(plot.load_results(results), plot.load_results(ablations), None, out,
+                                     default_reading="future")
+    assert got["target"][-1] == ("Status: **not met** (0.9 within 20 epochs: reached on 2 of the 5 future seeds "
+                                 "present (seeds 1, 2), not reached on complete seeds 3, 4, 5; seed-mean 0.6: future "
+                                 "not reached, ddpg_her 8000 episodes; 0.9 part not met, 0.6 part not met).")
