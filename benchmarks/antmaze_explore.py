@@ -9,7 +9,13 @@ of relabelled samples whose reward is already 0 (g' within the radius of ag[t+1]
 sample rewarded 0 says "reached" whatever the action did; at the share near 1 the critic learns almost nothing
 about walking from its relabelled goals.
 
+`--open-loop` also drives the ant with action noise alone, no actor, in the same envs: white (uniform in [-1, 1],
+Gaussian), coloured (power spectrum 1 / f^beta over an episode, scaled to a per-joint std, clipped to [-1, 1]: beta 1
+pink, 2 red) and Ornstein-Uhlenbeck noise, and reports how far each carries the torso in T steps: whether a
+time-correlated exploration noise would put the hindsight goals farther out than the script's per-step noise.
+
 python benchmarks/antmaze_explore.py --maze U --out benchmarks/results/antmaze/explore_U.json
+python benchmarks/antmaze_explore.py --maze U --frame-skips 10 --open-loop --out benchmarks/results/antmaze/noise_U.json
 """
 import json
 import os
@@ -44,6 +50,8 @@ class Args:
     """a best_model.pt or checkpoint.pt: explore with its actor and normalisers instead of an untrained actor"""
     seed: int = 1
     """the run's seed: training env seeds SeedSequence([seed, 0]) and the actor's initial weights, as the script"""
+    open_loop: bool = False
+    """if toggled, also the torso displacement under open-loop action noise (white, coloured, OU; no actor)"""
     out: Optional[str] = None
     """write the figures here as JSON"""
 
@@ -93,6 +101,62 @@ def measure(args, frame_skip):
             "abs_action": float(np.abs(episodes["actions"]).mean()), "seconds": round(time.time() - t0, 1)}
 
 
+def coloured_noise(T, dim, beta, rng):
+    """(T, dim) Gaussian noise whose power falls as 1 / f^beta (0 white, 1 pink, 2 red), unit std per column."""
+    freq = np.fft.rfftfreq(T)
+    freq[0] = freq[1]  # the mean's amplitude as the lowest frequency's
+    spectrum = freq[:, None] ** (-beta / 2.0) * (rng.standard_normal((len(freq), dim))
+                                                 + 1j * rng.standard_normal((len(freq), dim)))
+    x = np.fft.irfft(spectrum, n=T, axis=0)
+    return x / x.std(0, keepdims=True)
+
+
+def ou_noise(T, dim, theta, sigma, rng):
+    """(T, dim) Ornstein-Uhlenbeck noise from 0: x <- x - theta x + sigma N(0, 1)."""
+    x, out = np.zeros(dim), np.empty((T, dim))
+    for t in range(T):
+        x = x - theta * x + sigma * rng.standard_normal(dim)
+        out[t] = x
+    return out
+
+
+OPEN_LOOP = {  # name: (T, dim, rng) -> actions before clipping to [-1, 1]
+    "uniform white": lambda T, d, rng: rng.uniform(-1.0, 1.0, (T, d)),
+    "Gaussian white, std 0.5": lambda T, d, rng: 0.5 * rng.standard_normal((T, d)),
+    "pink (beta 1), std 0.5": lambda T, d, rng: 0.5 * coloured_noise(T, d, 1.0, rng),
+    "pink (beta 1), std 1": lambda T, d, rng: coloured_noise(T, d, 1.0, rng),
+    "red (beta 2), std 0.5": lambda T, d, rng: 0.5 * coloured_noise(T, d, 2.0, rng),
+    "red (beta 2), std 1": lambda T, d, rng: coloured_noise(T, d, 2.0, rng),
+    "OU, theta 0.15, sigma 0.3": lambda T, d, rng: ou_noise(T, d, 0.15, 0.3, rng),
+}
+
+
+def open_loop(args, frame_skip):
+    """Torso displacement over T steps under each open-loop noise of OPEN_LOOP, `args.episodes` episodes each."""
+    run_args = am.resolve_defaults(replace(am.Args(), maze=am.resolve_maze(args.maze), frame_skip=frame_skip))
+    T = am.EPISODE_STEPS[run_args.maze]
+    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip)
+    n, dim, rng, rows = envs.num_envs, envs.single_action_space.shape[0], np.random.default_rng(args.seed), []
+    for name, noise in OPEN_LOOP.items():
+        t0, final, largest = time.time(), [], []
+        for _ in range(-(-args.episodes // n)):
+            obs, _ = envs.reset()
+            start, far = obs["achieved_goal"].copy(), np.zeros(n)
+            actions = np.clip(np.stack([noise(T, dim, rng) for _ in range(n)], 1), -1.0, 1.0)  # (T, n, dim)
+            for t in range(T):
+                obs, *_ = envs.step(actions[t])
+                d = np.linalg.norm(obs["achieved_goal"] - start, axis=-1)
+                far = np.maximum(far, d)
+            final += list(d)
+            largest += list(far)
+        rows.append({"noise": name, "frame_skip": frame_skip, "episodes": len(final), "T": T,
+                     "final_displacement": float(np.mean(final)), "max_displacement": float(np.mean(largest)),
+                     "max_displacement_p90": float(np.quantile(largest, 0.9)),
+                     "abs_action": float(np.abs(actions).mean()), "seconds": round(time.time() - t0, 1)})
+    envs.close()
+    return rows
+
+
 def main(args):
     if args.episodes < 1 or args.samples < 1 or any(r <= 0 for r in args.radii) or any(k < 1 for k in args.frame_skips):
         sys.exit("error: --episodes, --samples, --frame-skips must be >= 1 and --radii > 0")
@@ -110,11 +174,17 @@ def main(args):
         print(f"| {row['frame_skip']} | {row['final_displacement']:.2f} / {row['max_displacement']:.2f} | "
               f"{row['path_length']:.1f} | {row['start_to_goal']:.1f} | {q['0.5']:.2f} / {q['0.9']:.2f} | {shares} | "
               f"{row['abs_action']:.2f} |")
+    noise_rows = [row for k in args.frame_skips for row in open_loop(args, k)] if args.open_loop else []
+    if noise_rows:
+        print("| open-loop noise | frame skip | final / largest displacement | largest, p90 | |a| |")
+        for row in noise_rows:
+            print(f"| {row['noise']} | {row['frame_skip']} | {row['final_displacement']:.2f} / "
+                  f"{row['max_displacement']:.2f} | {row['max_displacement_p90']:.2f} | {row['abs_action']:.2f} |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         with open(args.out, "w") as f:
             json.dump({"command": "python " + " ".join(sys.argv), "args": vars(args), "torch_threads":
-                       torch.get_num_threads(), "rows": rows}, f, indent=1)
+                       torch.get_num_threads(), "rows": rows, "open_loop": noise_rows}, f, indent=1)
         print(f"wrote {args.out}")
 
 

@@ -798,3 +798,18 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
                         (str(tmp_path / "cut.pt"), "not a readable checkpoint")):
         with pytest.raises(SystemExit, match=needle):
             d.load(bad)
+
+
+def test_open_loop_noises_have_their_spectrum_and_scale():
+    # benchmarks/antmaze_explore.py --open-loop: coloured noise of unit std per joint whose neighbouring steps are
+    # the more alike the redder it is (white ~0, pink in between, red near 1); OU noise of the stationary std
+    ex, rng = load("benchmarks/antmaze_explore"), np.random.default_rng(0)
+
+    def lag1(x):
+        return float(np.mean([np.corrcoef(x[:-1, j], x[1:, j])[0, 1] for j in range(x.shape[1])]))
+
+    white, pink, red = (ex.coloured_noise(500, 64, beta, rng) for beta in (0.0, 1.0, 2.0))
+    assert np.allclose(white.std(0), 1.0) and np.allclose(red.std(0), 1.0)
+    assert abs(lag1(white)) < 0.05 and 0.3 < lag1(pink) < 0.9 and lag1(red) > 0.9
+    ou = ex.ou_noise(20_000, 4, 0.15, 0.3, rng)[1000:]  # stationary std sigma / sqrt(1 - (1 - theta)^2) = 0.569
+    assert abs(ou.std() - 0.3 / math.sqrt(1 - 0.85 ** 2)) < 0.03 and abs(lag1(ou) - 0.85) < 0.02
