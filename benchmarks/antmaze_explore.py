@@ -138,7 +138,7 @@ def open_loop(args, frame_skip):
     envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip)
     n, dim, rng, rows = envs.num_envs, envs.single_action_space.shape[0], np.random.default_rng(args.seed), []
     for name, noise in OPEN_LOOP.items():
-        t0, final, largest = time.time(), [], []
+        t0, final, largest, abs_action = time.time(), [], [], []
         for _ in range(-(-args.episodes // n)):
             obs, _ = envs.reset()
             start, far = obs["achieved_goal"].copy(), np.zeros(n)
@@ -149,10 +149,11 @@ def open_loop(args, frame_skip):
                 far = np.maximum(far, d)
             final += list(d)
             largest += list(far)
+            abs_action.append(np.abs(actions).mean())
         rows.append({"noise": name, "frame_skip": frame_skip, "episodes": len(final), "T": T,
                      "final_displacement": float(np.mean(final)), "max_displacement": float(np.mean(largest)),
                      "max_displacement_p90": float(np.quantile(largest, 0.9)),
-                     "abs_action": float(np.abs(actions).mean()), "seconds": round(time.time() - t0, 1)})
+                     "abs_action": float(np.mean(abs_action)), "seconds": round(time.time() - t0, 1)})
     envs.close()
     return rows
 
