@@ -102,6 +102,8 @@ class Args:
     """probability that a sampled transition's goal is relabelled with a future achieved goal"""
     beta: float = 0.2
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
+    prior_eps: float = 0.0
+    """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
@@ -592,10 +594,15 @@ def prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight):
     return segment_logsumexp(log_probs, row_sample, u.shape[0])
 
 
-def kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight):
+def kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight, eps=0.0):
     """Single-sample estimate of KL(pi(.|s,g) || pi_prior(.|s,g)) at u ~ pi(.|s,g), Eq. (15).
-    Both densities are taken at the same u, so the tanh Jacobian cancels."""
-    return gaussian_log_prob(u, mu, log_std) - prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight)
+    Both densities are taken at the same u, so the tanh Jacobian cancels. eps > 0: the prior's density p is
+    taken as p + eps (the public code's log(p + 1e-16)), so KL <= log pi(u) - log eps and the prior's pull
+    on u fades where p << eps, i.e. where u is far from every subgoal's mode."""
+    log_prior = prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight)
+    if eps > 0:
+        log_prior = torch.logaddexp(log_prior, torch.full_like(log_prior, math.log(eps)))
+    return gaussian_log_prob(u, mu, log_std) - log_prior
 
 
 def resolve_prior_dtype(name, device):
@@ -654,7 +661,8 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         row_sample = subgoals["row_sample"]
         x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)  # (R, in)
         prior_mu, prior_log_std = prior_forward(actor_target, x_sg, prior_dtype, args.prior_chunk_rows)
-        kl = kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])
+        kl = kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"],
+                         args.prior_eps)
         if not has_prior.all():
             kl = torch.where(has_prior, kl, 0.0)  # no subgoal, no KL term: -Q alone
     else:
@@ -1022,6 +1030,7 @@ def validate_args(args):
               (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
               (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,
                "must be >= 0"),
+              (("prior_eps",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1) (0: the exact log density)"),
               (("actor_lr", "critic_lr", "dist_timeout_s"), lambda v: v > 0.0, "must be > 0"),
               (("sync_check_every",), lambda v: v >= 0, "must be >= 0 (0: only before each checkpoint)")]
     for names, ok, rule in checks:

@@ -258,6 +258,39 @@ def test_prior_log_prob_is_log_mixture_density():
     torch.testing.assert_close(one, gcqs.gaussian_log_prob(u, prior_mu[:, 0], prior_log_std[:, 0]))
 
 
+def test_kl_estimate_with_prior_eps_is_log_of_density_plus_eps_and_bounded():
+    """--prior-eps: KL = log pi(u) - log(p(u) + eps) (the public code's form); far from every subgoal's mode it
+    stays at log pi(u) - log eps and the prior no longer pulls on u, where the exact KL grows without bound."""
+    torch.manual_seed(3)
+    B, K, A, eps = 32, 8, 4, 1e-16
+    mu, log_std = torch.randn(B, A), torch.full((B, A), -1.0)
+    u = mu + log_std.exp() * torch.randn(B, A)
+    prior_mu, prior_log_std = torch.randn(B, K, A), torch.full((B, K, A), -1.0)
+    rows, log_w = torch.arange(B).repeat_interleave(K), torch.full((B * K,), -math.log(K))
+    args = (prior_mu.reshape(B * K, A), prior_log_std.reshape(B * K, A), rows, log_w)
+    got = gcqs.kl_estimate(u, mu, log_std, *args, eps=eps).double()
+    dens = torch.distributions.Normal(prior_mu.double(), prior_log_std.double().exp())
+    p = dens.log_prob(u.double().unsqueeze(1)).sum(-1).exp().mean(1)
+    expected = gcqs.gaussian_log_prob(u, mu, log_std).double() - torch.log(p + eps)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-4)
+    assert torch.equal(gcqs.kl_estimate(u, mu, log_std, *args, eps=0.0), gcqs.kl_estimate(u, mu, log_std, *args))
+    # narrow components (sigma e^-5) all 1 away from u in each of 4 dims: log p = -2 e^10 + 16.3, about -4.4e4
+    far_mu = (u.detach().unsqueeze(1) + 1.0).expand(B, K, A).reshape(B * K, A)
+    narrow = torch.full((B * K, A), -5.0)
+    for e, bound in ((eps, True), (0.0, False)):
+        u_leaf = u.detach().clone().requires_grad_(True)
+        kl = gcqs.kl_estimate(u_leaf, mu, log_std, far_mu, narrow, rows, log_w, eps=e)
+        kl.sum().backward()
+        log_pi = gcqs.gaussian_log_prob(u_leaf, mu, log_std).detach()
+        if bound:
+            torch.testing.assert_close(kl.detach(), log_pi - math.log(eps), rtol=0, atol=1e-3)
+            # only log pi(u)'s own gradient is left: (mu - u) / sigma^2
+            torch.testing.assert_close(u_leaf.grad, (mu - u_leaf.detach()) / log_std.exp() ** 2, rtol=0, atol=1e-3)
+        else:
+            assert (kl.detach() - log_pi > 4e4).all()
+            assert (u_leaf.grad.abs() > 1e3).all()  # the exact prior's pull: 1 / sigma^2 = e^10 per dim
+
+
 def test_twin_critic_one_pass_equals_separate_heads():
     torch.manual_seed(2)
     critic = gcqs.Critic(10, 3, 4, hidden_dim=32)
