@@ -7,6 +7,7 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - `--maze` U, S, Pi, Omega are the benchmark's layouts (via `maze_map`); UMaze, Medium, Large gymnasium's (L: Large).
 - Cells of 4 units against 8; success radius 2.5 (the benchmark's at cell 4, 0.625 of a cell) for U, S, Pi, Omega.
 - Ant steps of 0.1 s (frame skip 10, the benchmark's HIRO ant) for U, S, Pi, Omega; actions [-1, 1] against +-30.
+- Motor torque 30 at action +-1 (`--gear`, the HIRO ant's +-30) for U, S, Pi, Omega; gymnasium's 150 flips the ant.
 - UMaze, Medium, Large keep gymnasium's radius 0.45 and 0.05 s steps (frame skip 5).
 - Training: a goal in a random free cell from a start in another (`--train-start fixed`: from the test start cell).
 - Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
@@ -72,6 +73,8 @@ class Args:
     """the training reward's radius (0 within it of the goal g or g', else -1); default: --success-radius"""
     frame_skip: Optional[int] = None
     """MuJoCo steps of 0.01 s per env step; default: U, S, Pi, Omega 10 (the benchmark's 0.1 s), else 5 (gymnasium's)"""
+    gear: Optional[float] = None
+    """torque of each motor at action +-1; default: U, S, Pi, Omega 30 (the benchmark's ant), else 150 (gymnasium's)"""
     train_start: Literal["random", "fixed"] = "random"
     """training starts: in a random free cell (the paper), or fixed in the test start cell (BEAG); goals random"""
     n_epochs: int = 20
@@ -185,6 +188,7 @@ EPISODE_STEPS = {"U": 500, "S": 1000, "Pi": 1000, "Omega": 1000, "UMaze": 700, "
 BENCHMARK = ("U", "S", "Pi", "Omega")  # the benchmark's radius and ant step; gymnasium's for its own layouts
 SUCCESS_RADIUS = {maze: 2.5 if maze in BENCHMARK else 0.45 for maze in MAZES}  # 2.5: HIGL's U, BEAG's AntMazeSmall
 FRAME_SKIP = {maze: 10 if maze in BENCHMARK else 5 for maze in MAZES}  # x 0.01 s: 0.1 s (HIRO's ant), 0.05 s
+GEAR = {maze: 30.0 if maze in BENCHMARK else 150.0 for maze in MAZES}  # HIRO's motors: ctrl +-30, gear 1
 CELL_SIZE = 4.0  # gymnasium-robotics' maze_size_scaling for the ant
 VIDEO_EVERY = 4  # one frame every 4 env steps (0.4 s of ant time at frame skip 10, 0.2 s at 5)
 
@@ -203,11 +207,14 @@ def resolve_maze(name):
 
 
 def resolve_defaults(args):
-    """The per-maze defaults of `--success-radius`, `--frame-skip`, `--reward-radius` where None (the run records them)."""
+    """The per-maze defaults of `--success-radius`, `--frame-skip`, `--gear`, `--reward-radius` where None (the run
+    records them)."""
     if args.success_radius is None:
         args.success_radius = SUCCESS_RADIUS[args.maze]
     if args.frame_skip is None:
         args.frame_skip = FRAME_SKIP[args.maze]
+    if args.gear is None:
+        args.gear = GEAR[args.maze]
     if args.reward_radius is None:
         args.reward_radius = args.success_radius
     return args
@@ -262,9 +269,9 @@ class AntPositionObservation(gym.ObservationWrapper):
         return {**ob, "observation": np.concatenate([ob["achieved_goal"], ob["observation"]])}
 
 
-def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start="random"):
-    """One env; frame_skip None: the maze's default; train_start fixed: resets without options start in the test
-    start cell (gymnasium's "r" cell), with the goal in a random other free cell."""
+def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start="random", gear=None):
+    """One env; frame_skip, gear None: the maze's default; train_start fixed: resets without options start in the
+    test start cell (gymnasium's "r" cell), with the goal in a random other free cell."""
     walls, start = maze_cells(maze)[:2]
     if train_start == "fixed":
         walls = [["r" if (i, j) == start else cell for j, cell in enumerate(row)] for i, row in enumerate(walls)]
@@ -282,16 +289,19 @@ def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start
         env = gym.make("AntMaze_UMaze-v5", **kwargs)
         # gymnasium-robotics writes the maze's model to /tmp/ant_maze<time>.xml and never removes it; MuJoCo has read it
         os.remove(env.unwrapped.tmp_xml_file_path)
+        # torque = gear * action: gymnasium's 150 flips the ant onto its back within 30 steps of random actions
+        env.unwrapped.ant_env.model.actuator_gear[:, 0] = GEAR[maze] if gear is None else gear
         return AntPositionObservation(env)
 
     return thunk
 
 
 def make_vec_env(maze, n, seed, stream, T, contact_forces=False, render_first=False, rank=0, frame_skip=None,
-                 train_start="random"):
+                 train_start="random", gear=None):
     """`n` envs in lockstep, no autoreset: every episode is exactly T steps, seeded by `env_seeds`."""
-    envs = gym.vector.SyncVectorEnv([make_env(maze, T, contact_forces, render_first and i == 0, frame_skip, train_start)
-                                     for i in range(n)], autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    thunks = [make_env(maze, T, contact_forces, render_first and i == 0, frame_skip, train_start, gear)
+              for i in range(n)]
+    envs = gym.vector.SyncVectorEnv(thunks, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
     envs.reset(seed=env_seeds(n, seed, stream, rank))
     return envs
 
@@ -790,7 +800,7 @@ def main(args):
 
     T = args.max_episode_steps or EPISODE_STEPS[args.maze]
     eval_envs = make_vec_env(args.maze, min(args.n_test_rollouts, 20), args.seed, 1, T, args.contact_forces,
-                             args.capture_video, rank, args.frame_skip)
+                             args.capture_video, rank, args.frame_skip, gear=args.gear)
     space, act_dim = eval_envs.single_observation_space, eval_envs.single_action_space.shape[0]
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
 
@@ -801,10 +811,10 @@ def main(args):
     if args.evaluate is not None:
         return evaluate_saved(ckpt, args, run_dir, eval_envs, T, actor, obs_norm, goal_norm, rng, device)
     envs = make_vec_env(args.maze, args.num_envs, args.seed, 0, T, args.contact_forces, rank=rank,
-                        frame_skip=args.frame_skip, train_start=args.train_start)
+                        frame_skip=args.frame_skip, train_start=args.train_start, gear=args.gear)
     distance_envs = None if args.distance_episodes == 0 else make_vec_env(  # success against distance, stream 3
         args.maze, min(args.distance_episodes, 20), args.seed, 3, T, args.contact_forces, rank=rank,
-        frame_skip=args.frame_skip)
+        frame_skip=args.frame_skip, gear=args.gear)
     PROGRESS_COLUMNS[:] = progress_columns(0 if distance_envs is None else len(corridor_path(args.maze)))
     actor_target = Actor(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
     critic_target = Critic(obs_dim, goal_dim, act_dim, args.hidden_dim).to(device)
@@ -1004,12 +1014,13 @@ def prepare(args):
     ckpt = None
     if args.resume is not None or args.evaluate is not None:
         ckpt = load_checkpoint(args.resume or args.evaluate, "--resume" if args.resume else "--evaluate")
-        for key, before in (("frame_skip", 5), ("train_start", "random"), ("distance_episodes", 0)):
+        for key, before in (("frame_skip", 5), ("train_start", "random"), ("distance_episodes", 0), ("gear", 150.0)):
             ckpt["args"].setdefault(key, before)  # a checkpoint from before these flags ran so
     if args.resume is not None:
         args = resumed_args(args, ckpt, world_size)
     elif args.evaluate is not None:
-        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "frame_skip", "hidden_dim"):
+        for key in ("maze", "max_episode_steps", "contact_forces", "success_radius", "frame_skip", "gear",
+                    "hidden_dim"):
             setattr(args, key, ckpt["args"][key])
     resolve_defaults(args)
     check_buffer_size(args, args.max_episode_steps or EPISODE_STEPS[args.maze])  # before the run's folder
@@ -1024,7 +1035,7 @@ def validate_args(args):
                "must be a positive integer"),
               (("max_episode_steps", "frame_skip"), lambda v: v is None or v > 0, "must be a positive integer"),
               (("distance_episodes",), lambda v: v >= 0, "must be >= 0 (0: no success-against-distance evaluation)"),
-              (("success_radius", "reward_radius"), lambda v: v is None or v > 0.0, "must be > 0"),
+              (("success_radius", "reward_radius", "gear"), lambda v: v is None or v > 0.0, "must be > 0"),
               (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
                "is a probability/fraction and must be in [0, 1]"),
               (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),

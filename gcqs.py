@@ -15,6 +15,7 @@ Deviations from the paper and its public code, one line each (detail: README, "g
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
 - Eq. (14) in a fast form: subgoals within `--subgoal-merge-tol` merged, chunked, `--prior-dtype` (docs/speed.md).
 - Neither actor loss has an action L2 penalty (nor has the public code); `ddpg_her.py` has `--action-l2`.
+- Eq. (15)'s KL takes the prior's exact log density; the public code's log(p + 1e-16) is `--prior-eps 1e-16`.
 """
 import csv
 import difflib

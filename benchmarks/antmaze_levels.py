@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import antmaze_gcqs as am  # noqa: E402
 
-SETTINGS = ("maze", "max_episode_steps", "frame_skip", "success_radius", "distance_episodes", "seed")
+SETTINGS = ("maze", "max_episode_steps", "frame_skip", "gear", "success_radius", "distance_episodes", "seed")
 
 
 @dataclass
@@ -42,6 +42,8 @@ class Args:
     """T; default: the maze's (antmaze_gcqs.py's)"""
     frame_skip: Optional[int] = None
     """default: the maze's (antmaze_gcqs.py's)"""
+    gear: Optional[float] = None
+    """motor torque at action +-1; default: the maze's (antmaze_gcqs.py's)"""
     success_radius: Optional[float] = None
     """default: the maze's (antmaze_gcqs.py's)"""
     distance_episodes: int = 10
@@ -90,6 +92,7 @@ def resolved(settings):
 
 def key_of(settings):
     return (f"{settings['maze']} T={settings['max_episode_steps']} frame_skip={settings['frame_skip']} "
+            f"gear={settings['gear']:g} "
             f"radius={settings['success_radius']:g} episodes={settings['distance_episodes']} seed={settings['seed']}")
 
 
@@ -97,7 +100,8 @@ def compute_levels(settings):
     """The zero-action and the random-action levels (and an untrained actor's) by `am.evaluate_path_cells`."""
     args = am.Args(**settings)
     T, cells = settings["max_episode_steps"], am.corridor_path(settings["maze"])
-    envs = am.make_vec_env(args.maze, min(args.distance_episodes, 20), args.seed, 3, T, frame_skip=args.frame_skip)
+    envs = am.make_vec_env(args.maze, min(args.distance_episodes, 20), args.seed, 3, T, frame_skip=args.frame_skip,
+                           gear=args.gear)
     space = envs.single_observation_space
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     seeds = am.env_seeds(envs.num_envs, args.seed, 3)
@@ -143,6 +147,7 @@ def run_settings(run, fallback):
         if (folder / name).exists():
             saved = torch.load(folder / name, map_location="cpu", weights_only=True, mmap=True)["args"]
             saved.setdefault("frame_skip", 5)  # a run from before the flag
+            saved.setdefault("gear", 150.0)  # a run from before the flag: gymnasium's motors
             return folder, rows, resolved({key: saved.get(key, fallback[key]) for key in SETTINGS})
     return folder, rows, fallback
 

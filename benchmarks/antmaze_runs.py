@@ -29,8 +29,9 @@ from pathlib import Path
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-SETTINGS = ("maze", "max_episode_steps", "success_radius", "reward_radius", "frame_skip", "train_start", "subgoals",
-            "beta", "gamma", "bc_coef", "batch_size", "n_subgoals", "num_envs", "n_update_blocks", "distance_episodes")
+SETTINGS = ("maze", "max_episode_steps", "success_radius", "reward_radius", "frame_skip", "gear", "train_start",
+            "subgoals", "beta", "gamma", "bc_coef", "prior_eps", "batch_size", "n_subgoals", "num_envs",
+            "n_update_blocks", "distance_episodes")
 
 
 @dataclass

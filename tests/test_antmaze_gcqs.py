@@ -243,6 +243,29 @@ def test_per_maze_radius_frame_skip_and_the_env_step():
         env.close()
 
 
+def test_gear_is_the_benchmark_ants_and_keeps_it_upright():
+    """--gear: U, S, Pi, Omega default to the HIRO ant's motors (torque 30 at action 1), gymnasium's own mazes keep 150.
+    Uniform random actions at 150 turn the ant onto its back (torso's up axis below the horizon) within 200 steps in
+    every episode tried (median step 30 at frame skip 10); at 30 it stays upright, and it still moves."""
+    assert [am.resolve_defaults(am.Args(maze=m)).gear for m in ("U", "Omega", "UMaze", "Large")] == [30, 30, 150, 150]
+    assert am.resolve_defaults(am.Args(maze="U", gear=80.0)).gear == 80.0
+    for gear, expect_flip in ((None, False), (150.0, True)):
+        env = am.make_env("U", 200, False, gear=gear)()
+        ant = env.unwrapped.ant_env
+        assert np.all(ant.model.actuator_gear[:, 0] == (30.0 if gear is None else gear))
+        rng = np.random.default_rng(0)
+        for episode in range(3):
+            ob, _ = env.reset(seed=episode)
+            start, flipped, moved = ob["achieved_goal"].copy(), False, 0.0
+            for _ in range(200):
+                ob, *_ = env.step(rng.uniform(-1, 1, 8).astype(np.float32))
+                qw, qx, qy, qz = ob["observation"][3:7]  # torso x, y, z, then its quaternion
+                flipped |= 1 - 2 * (qx ** 2 + qy ** 2) < 0
+                moved = max(moved, float(np.linalg.norm(ob["achieved_goal"] - start)))
+            assert flipped == expect_flip and moved > 0.3, (gear, episode, flipped, moved)
+        env.close()
+
+
 def test_train_start_fixed_starts_in_the_start_cell():
     """--train-start fixed: every training reset puts the torso in the test start cell, the goal in a random other
     free cell; random starts cover the maze. Test resets (with options) are the same either way."""
@@ -698,9 +721,9 @@ def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     """benchmarks/antmaze_levels.py: the zero-action and random-action levels of the script's own evaluation, once
     per setting (the cache answers the second time), and the success-against-path-cell figure of a run."""
     levels = load("benchmarks/antmaze_levels")
-    settings = levels.resolved({"maze": "u", "max_episode_steps": 10, "frame_skip": None, "success_radius": None,
-                                "distance_episodes": 2, "seed": 1})
-    assert levels.key_of(settings) == "U T=10 frame_skip=10 radius=2.5 episodes=2 seed=1"
+    settings = levels.resolved({"maze": "u", "max_episode_steps": 10, "frame_skip": None, "gear": None,
+                                "success_radius": None, "distance_episodes": 2, "seed": 1})
+    assert levels.key_of(settings) == "U T=10 frame_skip=10 gear=30 radius=2.5 episodes=2 seed=1"
     cache = tmp_path / "chance_levels.json"
     found = levels.levels(settings, str(cache))
     walls, start = am.maze_cells("U")[:2]
