@@ -13,9 +13,13 @@ about walking from its relabelled goals.
 Gaussian), coloured (power spectrum 1 / f^beta over an episode, scaled to a per-joint std, clipped to [-1, 1]: beta 1
 pink, 2 red) and Ornstein-Uhlenbeck noise, and reports how far each carries the torso in T steps: whether a
 time-correlated exploration noise would put the hindsight goals farther out than the script's per-step noise.
+Every row also gives the share of steps the ant spends on its back (the torso's up axis below the horizon), per
+motor gear (`--gears`: the benchmark ant's 30, gymnasium's 150).
 
-python benchmarks/antmaze_explore.py --maze U --out benchmarks/results/antmaze/explore_U.json
-python benchmarks/antmaze_explore.py --maze U --frame-skips 10 --open-loop --out benchmarks/results/antmaze/noise_U.json
+python benchmarks/antmaze_explore.py --maze U --gears 150 --out benchmarks/results/antmaze/explore_U.json
+python benchmarks/antmaze_explore.py --maze U --frame-skips 10 --gears 150 --open-loop \
+    --out benchmarks/results/antmaze/noise_U.json
+python benchmarks/antmaze_explore.py --maze U --frame-skips 10 --open-loop --out benchmarks/results/antmaze/gear_U.json
 """
 import json
 import os
@@ -40,6 +44,8 @@ class Args:
     """the maze (as antmaze_gcqs.py's --maze)"""
     frame_skips: tuple[int, ...] = (10, 5)
     """ant steps to compare (10: the benchmark's 0.1 s, the default for U, S, Pi, Omega; 5: gymnasium's 0.05 s)"""
+    gears: tuple[float, ...] = (30.0, 150.0)
+    """motor torques at action +-1 to compare (30: the benchmark's ant, U, S, Pi, Omega's default; 150: gymnasium's)"""
     episodes: int = 40
     """training episodes per frame skip (20 cycles of the script's 2 envs)"""
     radii: tuple[float, ...] = (0.1, 0.25, 0.45, 1.0, 2.5)
@@ -56,14 +62,20 @@ class Args:
     """write the figures here as JSON"""
 
 
-def explore(args, frame_skip):
+def upside_down(obs):
+    """Whether the torso's up axis points below the horizon: obs (..., 29+) = torso x, y, z, quaternion w, x, y, z."""
+    qx, qy = obs[..., 4], obs[..., 5]
+    return 1.0 - 2.0 * (qx ** 2 + qy ** 2) < 0.0
+
+
+def explore(args, frame_skip, gear):
     """Episodes as the script's first training cycles collect them: (episodes, stats) over `args.episodes`."""
     run_args = am.resolve_defaults(replace(am.Args(), maze=am.resolve_maze(args.maze), frame_skip=frame_skip,
-                                           seed=args.seed))
+                                           gear=gear, seed=args.seed))
     T = am.EPISODE_STEPS[run_args.maze]
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip)
+    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip, gear=gear)
     space = envs.single_observation_space
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     actor = am.Actor(obs_dim, goal_dim, envs.single_action_space.shape[0], run_args.hidden_dim)
@@ -80,9 +92,9 @@ def explore(args, frame_skip):
     return episodes, run_args, rng
 
 
-def measure(args, frame_skip):
+def measure(args, frame_skip, gear):
     t0 = time.time()
-    episodes, run_args, rng = explore(args, frame_skip)
+    episodes, run_args, rng = explore(args, frame_skip, gear)
     ag = episodes["ag"]  # (N, T+1, 2): the torso's x, y
     displacement = np.linalg.norm(ag - ag[:, :1], axis=-1)
     sample = am.relabel_future(episodes, args.samples, run_args.relabel_ratio,
@@ -90,7 +102,8 @@ def measure(args, frame_skip):
     relabelled = sample["offset"] > 0
     gap = np.linalg.norm(sample["goal"] - sample["ag_next"], axis=-1)[relabelled]
     start_goal = np.linalg.norm(episodes["g"][:, 0] - ag[:, 0], axis=-1)
-    return {"frame_skip": frame_skip, "episodes": len(ag), "T": ag.shape[1] - 1,
+    return {"frame_skip": frame_skip, "gear": gear, "episodes": len(ag), "T": ag.shape[1] - 1,
+            "upside_down_share": float(upside_down(episodes["obs"]).mean()),
             "final_displacement": float(displacement[:, -1].mean()),
             "max_displacement": float(displacement.max(1).mean()),
             "max_displacement_p90": float(np.quantile(displacement.max(1), 0.9)),
@@ -131,26 +144,29 @@ OPEN_LOOP = {  # name: (T, dim, rng) -> actions before clipping to [-1, 1]
 }
 
 
-def open_loop(args, frame_skip):
+def open_loop(args, frame_skip, gear):
     """Torso displacement over T steps under each open-loop noise of OPEN_LOOP, `args.episodes` episodes each."""
-    run_args = am.resolve_defaults(replace(am.Args(), maze=am.resolve_maze(args.maze), frame_skip=frame_skip))
+    run_args = am.resolve_defaults(replace(am.Args(), maze=am.resolve_maze(args.maze), frame_skip=frame_skip,
+                                           gear=gear))
     T = am.EPISODE_STEPS[run_args.maze]
-    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip)
+    envs = am.make_vec_env(run_args.maze, run_args.num_envs, args.seed, 0, T, frame_skip=frame_skip, gear=gear)
     n, dim, rng, rows = envs.num_envs, envs.single_action_space.shape[0], np.random.default_rng(args.seed), []
     for name, noise in OPEN_LOOP.items():
-        t0, final, largest, abs_action = time.time(), [], [], []
+        t0, final, largest, abs_action, flipped = time.time(), [], [], [], []
         for _ in range(-(-args.episodes // n)):
             obs, _ = envs.reset()
             start, far = obs["achieved_goal"].copy(), np.zeros(n)
             actions = np.clip(np.stack([noise(T, dim, rng) for _ in range(n)], 1), -1.0, 1.0)  # (T, n, dim)
             for t in range(T):
                 obs, *_ = envs.step(actions[t])
+                flipped.append(upside_down(obs["observation"]))
                 d = np.linalg.norm(obs["achieved_goal"] - start, axis=-1)
                 far = np.maximum(far, d)
             final += list(d)
             largest += list(far)
             abs_action.append(np.abs(actions).mean())
-        rows.append({"noise": name, "frame_skip": frame_skip, "episodes": len(final), "T": T,
+        rows.append({"noise": name, "frame_skip": frame_skip, "gear": gear, "episodes": len(final), "T": T,
+                     "upside_down_share": float(np.mean(flipped)),
                      "final_displacement": float(np.mean(final)), "max_displacement": float(np.mean(largest)),
                      "max_displacement_p90": float(np.quantile(largest, 0.9)),
                      "abs_action": float(np.mean(abs_action)), "seconds": round(time.time() - t0, 1)})
@@ -159,27 +175,32 @@ def open_loop(args, frame_skip):
 
 
 def main(args):
-    if args.episodes < 1 or args.samples < 1 or any(r <= 0 for r in args.radii) or any(k < 1 for k in args.frame_skips):
-        sys.exit("error: --episodes, --samples, --frame-skips must be >= 1 and --radii > 0")
+    if args.episodes < 1 or args.samples < 1 or any(r <= 0 for r in args.radii) \
+            or any(k < 1 for k in args.frame_skips) or any(g <= 0 for g in args.gears):
+        sys.exit("error: --episodes, --samples, --frame-skips must be >= 1 and --radii, --gears > 0")
     if args.model is not None and not os.path.isfile(args.model):
         sys.exit(f"error: --model {args.model!r} is not a file (a best_model.pt or checkpoint.pt of antmaze_gcqs.py)")
-    rows = [measure(args, k) for k in args.frame_skips]
+    rows = [measure(args, k, gear) for k in args.frame_skips for gear in args.gears]
     print(f"{args.maze}, {rows[0]['episodes']} training episodes of T = {rows[0]['T']} per frame skip, "
           f"{'the model ' + args.model if args.model else 'an untrained actor'} with the script's exploration")
     head = " | ".join(f"reward 0 at {r}" for r in args.radii)
-    print(f"| frame skip | final / largest displacement | path length | start to goal | g' to ag[t+1] median / p90 | "
-          f"{head} | |a| |")
+    print(f"| frame skip | gear | on its back | final / largest displacement | path length | start to goal | "
+          f"g' to ag[t+1] median / p90 | {head} | |a| |")
     for row in rows:
         shares = " | ".join(f"{row['relabelled_reward0_share'][str(r)]:.3f}" for r in args.radii)
         q = row["relabelled_gap_quantiles"]
-        print(f"| {row['frame_skip']} | {row['final_displacement']:.2f} / {row['max_displacement']:.2f} | "
+        print(f"| {row['frame_skip']} | {row['gear']:g} | {row['upside_down_share']:.2f} | "
+              f"{row['final_displacement']:.2f} / {row['max_displacement']:.2f} | "
               f"{row['path_length']:.1f} | {row['start_to_goal']:.1f} | {q['0.5']:.2f} / {q['0.9']:.2f} | {shares} | "
               f"{row['abs_action']:.2f} |")
-    noise_rows = [row for k in args.frame_skips for row in open_loop(args, k)] if args.open_loop else []
+    noise_rows = [row for k in args.frame_skips for gear in args.gears for row in open_loop(args, k, gear)] \
+        if args.open_loop else []
     if noise_rows:
-        print("| open-loop noise | frame skip | final / largest displacement | largest, p90 | |a| |")
+        print("| open-loop noise | frame skip | gear | on its back | final / largest displacement | largest, p90 "
+              "| |a| |")
         for row in noise_rows:
-            print(f"| {row['noise']} | {row['frame_skip']} | {row['final_displacement']:.2f} / "
+            print(f"| {row['noise']} | {row['frame_skip']} | {row['gear']:g} | {row['upside_down_share']:.2f} | "
+                  f"{row['final_displacement']:.2f} / "
                   f"{row['max_displacement']:.2f} | {row['max_displacement_p90']:.2f} | {row['abs_action']:.2f} |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

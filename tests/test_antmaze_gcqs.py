@@ -836,3 +836,8 @@ def test_open_loop_noises_have_their_spectrum_and_scale():
     assert abs(lag1(white)) < 0.05 and 0.3 < lag1(pink) < 0.9 and lag1(red) > 0.9
     ou = ex.ou_noise(20_000, 4, 0.15, 0.3, rng)[1000:]  # stationary std sigma / sqrt(1 - (1 - theta)^2) = 0.569
     assert abs(ou.std() - 0.3 / math.sqrt(1 - 0.85 ** 2)) < 0.03 and abs(lag1(ou) - 0.85) < 0.02
+    # the share of steps on the ant's back: the torso's up axis below the horizon (quaternion w, x, y, z at 3:7)
+    obs = np.zeros((4, 29))
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))  # a tilt of 60 deg about x, and of 120 deg
+    obs[:, 3:7] = [[1, 0, 0, 0], [c, s, 0, 0], [s, c, 0, 0], [0, math.sqrt(0.5), math.sqrt(0.5), 0]]  # 4th: 180 deg
+    assert ex.upside_down(obs).tolist() == [False, False, True, True]
