@@ -37,6 +37,9 @@ sys.path.insert(0, str(ROOT))
 import antmaze_gcqs as am  # noqa: E402
 import gcqs  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from antmaze_explore import upside_down  # noqa: E402
+
 EDGES = {"antmaze_gcqs": (1.0, 2.0, 4.0, 8.0), "gcqs": (0.05, 0.1, 0.2, 0.3)}  # the reward radius is added below
 
 
@@ -200,6 +203,12 @@ def diagnose(ckpt, args):
               ckpt.get("success_rate"), "reward_radius": float(radius), "edges": list(edges), "batch_size":
               args.batch_size, "n_actions": args.n_actions, "noise_draws": args.noise_draws, "T": T, "episodes_stored": int(len(data["ag"]))}
     n_target = ckpt["updates"] // run_args["n_batches"]  # one soft update after each block of n_batches updates
+    if script == "antmaze_gcqs":  # how much of the data the ant spent on its back (torso's up axis below the horizon)
+        flipped = upside_down(data["obs"])  # (episodes, T + 1), episodes in the buffer's storage order
+        report["upside_down"] = {"share_of_steps": float(flipped.mean()),
+                                 "episodes_ending_on_back": float(flipped[:, -1].mean()),
+                                 "share_of_steps_by_tenth": [float(flipped[part].mean()) for part in
+                                                             np.array_split(np.arange(len(flipped)), 10) if len(part)]}
     report["target_updates"] = int(n_target)
     report["q_unreached_at_target_lag"] = target_lag_q(n_target, run_args["polyak"], run_args["gamma"])
     relabelled = torch.as_tensor(sample["offset"] > 0)
@@ -238,6 +247,11 @@ def print_report(report):
                   f"{row['q_policy']:.2f} | {row['q_policy_std_over_states']:.3f} | {row['q_random_std']:.4f} | "
                   f"{row['q_random_range']:.3f} | {row['policy_beats_random']:.2f} | {row['grad_q_norm']:.4f} | "
                   f"{row['q_buffer_action']:.2f} | {row['realised_return']:.2f} |")
+    if "upside_down" in report:
+        flip = report["upside_down"]
+        print(f"stored steps on the ant's back {flip['share_of_steps']:.2f} (by tenth of the buffer: "
+              f"{' '.join(f'{v:.2f}' for v in flip['share_of_steps_by_tenth'])}); episodes ending on its back "
+              f"{flip['episodes_ending_on_back']:.2f}")
     g = report["desired_goal"]["all"]
     if "kl" not in g:
         return

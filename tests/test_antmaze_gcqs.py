@@ -816,6 +816,9 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
         assert -1.0 / (1 - 0.98) <= part["all"]["realised_return"] <= 0.0
     assert report["desired_goal"]["all"]["n"] == 64 and "grad_beta_kl_norm" in report["desired_goal"]["all"]
+    stored = d.upside_down(d.load(args.checkpoint)["buffer"]["data"]["obs"][:4].numpy())
+    assert report["upside_down"]["share_of_steps"] == pytest.approx(float(stored.mean()))
+    assert len(report["upside_down"]["share_of_steps_by_tenth"]) == 4  # 4 episodes stored: 4 non-empty parts
     (tmp_path / "cut.pt").write_bytes((run_dir / "checkpoint.pt").read_bytes()[:5000])
     for bad, needle in (("nothing.pt", "is not a file"), (str(run_dir / "best_model.pt"), "with its replay buffer"),
                         (str(tmp_path / "cut.pt"), "not a readable checkpoint")):
