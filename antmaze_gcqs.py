@@ -289,7 +289,7 @@ def make_env(maze, T, contact_forces, render=False, frame_skip=None, train_start
         env = gym.make("AntMaze_UMaze-v5", **kwargs)
         # gymnasium-robotics writes the maze's model to /tmp/ant_maze<time>.xml and never removes it; MuJoCo has read it
         os.remove(env.unwrapped.tmp_xml_file_path)
-        # torque = gear * action: gymnasium's 150 flips the ant onto its back within 30 steps of random actions
+        # torque = gear * action: at gymnasium's 150 random actions keep the ant on its back 0.9 of the time
         env.unwrapped.ant_env.model.actuator_gear[:, 0] = GEAR[maze] if gear is None else gear
         return AntPositionObservation(env)
 

@@ -246,7 +246,7 @@ def test_per_maze_radius_frame_skip_and_the_env_step():
 def test_gear_is_the_benchmark_ants_and_keeps_it_upright():
     """--gear: U, S, Pi, Omega default to the HIRO ant's motors (torque 30 at action 1), gymnasium's own mazes keep 150.
     Uniform random actions at 150 turn the ant onto its back (torso's up axis below the horizon) within 200 steps in
-    every episode tried (median step 30 at frame skip 10); at 30 it stays upright, and it still moves."""
+    every episode tried; at 30 it stays upright, and it still moves."""
     assert [am.resolve_defaults(am.Args(maze=m)).gear for m in ("U", "Omega", "UMaze", "Large")] == [30, 30, 150, 150]
     assert am.resolve_defaults(am.Args(maze="U", gear=80.0)).gear == 80.0
     for gear, expect_flip in ((None, False), (150.0, True)):
