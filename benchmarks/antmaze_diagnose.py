@@ -90,7 +90,7 @@ def summary(values, mask=None):
     out = {"n": int(mask.sum())}
     if out["n"] == 0:
         return out
-    out.update({key: float(value[mask].mean()) for key, value in values.items()})
+    out.update({key: float(value[mask].nanmean()) for key, value in values.items()})  # NaN: no such value there
     out["q_policy_std_over_states"] = float(values["q_policy"][mask].std()) if out["n"] > 1 else 0.0
     return out
 
@@ -119,10 +119,12 @@ def target_lag_q(n_target_updates, polyak, gamma):
     return -1.0 + gamma * target
 
 
-def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noise_draws, generator):
+def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noise_draws, generator, prior_eps=0.0):
     """The subgoal step's pull on mu per state at (s, g), u = mu + sigma * eps as there: the norms of d(beta * KL)/d mu
     and d(-Q)/d mu averaged over `noise_draws` antithetic pairs (eps, -eps), and of their standard errors (the norm a pull of zero
-    would show: one draw is mostly noise, with sigma near 1 about beta * sqrt(act_dim) whatever the prior)."""
+    would show: one draw is mostly noise, with sigma near 1 about beta * sqrt(act_dim) whatever the prior); the KL as
+    the run takes it (its `--prior-eps`). And the prior's own actions: |tanh(mu_j)| and log-std over each state's
+    subgoals (weighted by their counts), and the distance from tanh(mu) at g to the nearest subgoal's tanh(mu_j)."""
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
     with torch.no_grad():
         mu0, log_std = actor(x_g)
@@ -138,7 +140,8 @@ def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noi
         for sign in (1.0, -1.0):  # an antithetic pair: the part of each gradient linear in eps cancels
             mu = mu0.clone().requires_grad_(True)
             u = mu + log_std.exp() * sign * eps
-            kl = module.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])
+            kl = module.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"],
+                                    prior_eps)
             kl = torch.where(subgoals["has_prior"], kl, 0.0)
             grads["beta_kl"] = grads["beta_kl"] + torch.autograd.grad((beta * kl).sum(), mu)[0] / 2
             grads["neg_q"] = grads["neg_q"] + torch.autograd.grad(-q_min(critic, x_g, torch.tanh(u)).sum(), mu)[0] / 2
@@ -146,13 +149,27 @@ def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noi
         for name, grad in grads.items():
             sums[name][0] += grad
             sums[name][1] += grad ** 2
-    out = {"kl": kl_mean}
+    out = {"kl": kl_mean, **prior_actions(mu0, prior_mu, prior_log_std, row_sample, subgoals["log_weight"])}
     for name, (total, squares) in sums.items():
         mean = total / noise_draws
         variance = (squares / noise_draws - mean ** 2).clamp(min=0) * noise_draws / max(noise_draws - 1, 1)
         out[f"grad_{name}_norm"] = mean.norm(dim=1)
         out[f"grad_{name}_noise_norm"] = (variance / noise_draws).sqrt().norm(dim=1)
     return out
+
+
+def prior_actions(mu, prior_mu, prior_log_std, row_sample, row_log_weight):
+    """Per state (B,) from its R subgoal rows: the count-weighted means of |tanh(mu_j)| and log-std_j, and
+    min_j |tanh(mu) - tanh(mu_j)|; a state without subgoals gets NaN (left out of the summaries)."""
+    B = len(mu)
+    weight = row_log_weight.exp()  # c_j / K
+    per_row = {"prior_abs_action": torch.tanh(prior_mu).abs().mean(1), "prior_log_std": prior_log_std.mean(1)}
+    total = torch.zeros(B).index_add_(0, row_sample, weight)
+    out = {name: torch.zeros(B).index_add_(0, row_sample, weight * value) / total for name, value in per_row.items()}
+    gap = (torch.tanh(mu)[row_sample] - torch.tanh(prior_mu)).norm(dim=1)
+    out["prior_nearest_mode_gap"] = torch.full((B,), float("inf")).scatter_reduce(0, row_sample, gap, "amin")
+    none = total == 0
+    return {name: torch.where(none, float("nan"), value) for name, value in out.items()}
 
 
 def load(path):
@@ -224,7 +241,7 @@ def diagnose(ckpt, args):
                       data["ag"][sample["ep"]], raw_goal, sample["t"], run_args["gamma"], compute_reward))}
         if name == "desired_goal" and run_args["beta"] > 0:
             values.update(step2_forces(actor, nets["actor_target"], critic, batch, subgoals, module,
-                                       run_args["beta"], args.noise_draws, generator))
+                                       run_args["beta"], args.noise_draws, generator, run_args.get("prior_eps", 0.0)))
         distance = torch.as_tensor(np.linalg.norm(raw_goal - ag_now, axis=-1))
         mask = torch.ones(args.batch_size, dtype=torch.bool) if mask is None else mask
         report[name] = {"all": summary(values, mask),
@@ -258,6 +275,9 @@ def print_report(report):
     print(f"subgoal step at (s, g), over {report['noise_draws']} pairs of draws of u: |d(beta KL)/d mu| "
           f"{g['grad_beta_kl_norm']:.4f} (noise {g['grad_beta_kl_noise_norm']:.4f}), |d(-Q)/d mu| "
           f"{g['grad_neg_q_norm']:.4f} (noise {g['grad_neg_q_noise_norm']:.4f}), KL {g['kl']:.4f}")
+    print(f"the prior at the subgoals: |tanh(mu_j)| {g['prior_abs_action']:.3f} (the policy at g: "
+          f"{g['abs_action']:.3f}), log-std {g['prior_log_std']:.2f} ({g['log_std']:.2f}); |tanh(mu) - tanh(mu_j)| "
+          f"to the nearest subgoal's mode {g['prior_nearest_mode_gap']:.3f}")
 
 
 def main(args):

@@ -781,6 +781,46 @@ def test_diagnose_action_sensitivity_against_closed_form():
         "0-0.45": (1, 1.0), "0.45-1": (2, 3.0), "1-inf": (1, 8.0)}
 
 
+class FixedActor(torch.nn.Module):
+    """mu = offset in every action dim, log-std = log(0.5), whatever the input."""
+
+    def __init__(self, offset, act_dim=8):
+        super().__init__()
+        self.offset, self.act_dim = offset, act_dim
+
+    def forward(self, x):
+        return torch.full((len(x), self.act_dim), self.offset), torch.full((len(x), self.act_dim), math.log(0.5))
+
+
+def test_diagnose_prior_actions_and_the_runs_prior_eps():
+    """The prior's actions per state from its weighted subgoal rows; the subgoal step's KL pull as the run takes it:
+    with the prior's modes 6 sigma away, the exact KL pulls mu towards them (|d KL / d mu| = sqrt(A) |mu - mu_j| /
+    sigma_j^2 per draw's mean), the floored KL (--prior-eps 1e-16) leaves mu alone (log pi's own gradient under
+    u = mu + sigma eps is 0, and the floor is constant)."""
+    d, A = load("benchmarks/antmaze_diagnose"), 8
+    mu = torch.tensor([[0.0] * A, [0.5] * A, [0.2] * A])
+    prior_mu = torch.tensor([[0.0] * A, [1.0] * A, [0.5] * A])
+    rows, log_w = torch.tensor([0, 0, 1]), torch.log(torch.tensor([0.75, 0.25, 1.0]))
+    out = d.prior_actions(mu, prior_mu, torch.full((3, A), -1.0), rows, log_w)
+    np.testing.assert_allclose(out["prior_abs_action"][:2], [0.25 * math.tanh(1.0), math.tanh(0.5)], rtol=1e-6)
+    np.testing.assert_allclose(out["prior_log_std"][:2], [-1.0, -1.0])
+    np.testing.assert_allclose(out["prior_nearest_mode_gap"][:2], [0.0, 0.0], atol=1e-7)  # a mode at tanh(mu) itself
+    assert all(torch.isnan(value[2]) for value in out.values())  # state 2: no subgoals
+    assert d.summary({"q_policy": torch.tensor([1.0, 2.0, 3.0]), **out})["prior_log_std"] == -1.0  # NaN left out
+
+    B = 16
+    batch = {"obs": torch.zeros(B, 3), "desired_goal": torch.zeros(B, 2)}
+    subgoals = {"row_sample": torch.arange(B), "subgoal": torch.zeros(B, 2), "log_weight": torch.zeros(B),
+                "has_prior": torch.ones(B, dtype=torch.bool)}
+    forces = {eps: d.step2_forces(FixedActor(0.0), FixedActor(3.0), TwinQuadratic(), batch, subgoals, am, 1.0, 64,
+                                  torch.Generator().manual_seed(0), eps) for eps in (0.0, 1e-16)}
+    # exact: d/dmu -log N(mu + sigma e; 3, 0.5) = -(mu + sigma e - 3) / 0.25, antithetic mean 12 per dim
+    np.testing.assert_allclose(forces[0.0]["grad_beta_kl_norm"], 12 * math.sqrt(A), rtol=1e-4)
+    assert float(forces[1e-16]["grad_beta_kl_norm"].max()) < 1e-4
+    assert float(forces[1e-16]["kl"].max()) <= A * (-0.5 * math.log(2 * math.pi) - math.log(0.5)) + 36.85
+    np.testing.assert_allclose(forces[0.0]["prior_nearest_mode_gap"], math.tanh(3.0) * math.sqrt(A), rtol=1e-6)
+
+
 def test_diagnose_realised_return_and_target_lag():
     d = load("benchmarks/antmaze_diagnose")
     ag = np.array([[0.0, 0.2, 1.0, 1.05, 0.3]])[..., None]  # one episode, T = 4, 1-d goals
