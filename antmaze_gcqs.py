@@ -13,6 +13,7 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
 - One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
 - Rewards: the Fetch tasks' -1 / 0 at `--reward-radius` (default: the success radius; gymnasium's: 0 / 1).
+- `--random-goal-ratio` (not in the paper; default 0): that share of goals from random stored episodes, after HER.
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` draws with replacement from the allowed achieved goals, not all T+1 (unbiased).
 - Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes (then 10 per path cell).
@@ -103,6 +104,9 @@ class Args:
     """width of the 3 hidden layers of actor and critic"""
     relabel_ratio: float = 0.8
     """probability that a sampled transition's goal is relabelled with a future achieved goal"""
+    random_goal_ratio: float = 0.0
+    """fraction of the minibatch's goals then replaced by an achieved goal of a random stored episode and time (0: the
+    paper's future goals only); such goals join walks that no single episode holds"""
     beta: float = 0.2
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
     prior_eps: float = 0.0
@@ -501,10 +505,26 @@ def sample_subgoals(data, sample, mode, K, compute_reward, rng):
     return np.where(n_allowed[:, None] > 0, column, -1)
 
 
+def relabel_random(sample, episodes, ratio, compute_reward, rng):
+    """With probability `ratio` replace a sample's goal by ag[e, i] of a uniformly drawn stored episode e and time
+    i in 0..T, and recompute its reward. Unlike a future goal, such a goal need not lie on the sample's own episode,
+    so the critic's targets can join a walk from a state toward a place that other episodes reached from there on.
+    `random` marks the replaced samples (their `offset` is -1)."""
+    n_episodes, n = episodes["ag"].shape[:2]
+    B = len(sample["t"])
+    random_goal = rng.random(B) < ratio
+    goal = np.where(random_goal[:, None], episodes["ag"][rng.integers(0, n_episodes, B), rng.integers(0, n, B)],
+                    sample["goal"])
+    return {**sample, "goal": goal, "reward": compute_reward(sample["ag_next"], goal, {}).astype(np.float32),
+            "offset": np.where(random_goal, -1, sample["offset"]), "random": random_goal}
+
+
 def make_batch(data, args, compute_reward, obs_norm, goal_norm, rng, device):
     """Algorithm 1, lines 7-8 and Eq. (14)'s subgoals: a relabelled minibatch (normalised tensors), each sample's
     distinct subgoal rows (at most B*K; nothing (B, T) sized but under ahead) and the raw sample (for its offsets)."""
     sample = relabel_future(data, args.batch_size, args.relabel_ratio, compute_reward, rng)
+    if args.random_goal_ratio > 0:
+        sample = relabel_random(sample, data, args.random_goal_ratio, compute_reward, rng)
     times = sample_subgoals(data, sample, args.subgoals, args.n_subgoals, compute_reward, rng)  # (B, K)
     names = np.where(times >= 0, data["sg_rep"][sample["ep"][:, None], np.maximum(times, 0)], -1)
     row_sample, row_t, row_log_weight = distinct_subgoals(names)
@@ -917,7 +937,8 @@ class EpochLog:
             self.losses[key] = self.losses.get(key, 0.0) + value
         self.n_updates += 1
         self.prior_rows += len(subgoals["row_sample"])
-        self.offset_counts += np.bincount(sample["offset"], minlength=self.T + 1)
+        offsets = sample["offset"]
+        self.offset_counts += np.bincount(offsets[offsets >= 0], minlength=self.T + 1)  # random goals have none
 
 
 def log_epoch(run, writer, state, log, result, lengths, eval_s, by_cell):
@@ -1036,7 +1057,7 @@ def validate_args(args):
               (("max_episode_steps", "frame_skip"), lambda v: v is None or v > 0, "must be a positive integer"),
               (("distance_episodes",), lambda v: v >= 0, "must be >= 0 (0: no success-against-distance evaluation)"),
               (("success_radius", "reward_radius", "gear"), lambda v: v is None or v > 0.0, "must be > 0"),
-              (("relabel_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
+              (("relabel_ratio", "random_goal_ratio", "random_eps", "polyak"), lambda v: 0.0 <= v <= 1.0,
                "is a probability/fraction and must be in [0, 1]"),
               (("gamma",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
               (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,

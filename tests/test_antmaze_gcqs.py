@@ -393,6 +393,34 @@ def test_rows_and_memory_per_update_do_not_grow_with_T():
     assert peaks[2000] < 1.2 * peaks[100], peaks
 
 
+def test_random_goals_come_from_other_episodes_at_the_set_rate_with_their_rewards():
+    T, B, ratio = 50, 20_000, 0.3
+    rng = np.random.default_rng(3)
+    data = long_episodes(T, 8, rng)
+    data["ag"] += np.arange(8)[:, None, None] * 100.0  # each episode in its own region: a goal names its episode
+
+    def reward(ag, g, info):
+        return am.sparse_reward(ag, g, 0.45)
+
+    sample = am.relabel_future(data, B, 0.8, reward, np.random.default_rng(4))
+    kept = am.relabel_random(sample, data, 0.0, reward, np.random.default_rng(5))
+    assert not kept["random"].any() and np.array_equal(kept["goal"], sample["goal"])
+    out = am.relabel_random(sample, data, ratio, reward, np.random.default_rng(5))
+    drawn = out["random"]
+    assert abs(drawn.mean() - ratio) < 4 * math.sqrt(ratio * (1 - ratio) / B)
+    np.testing.assert_array_equal(out["goal"][~drawn], sample["goal"][~drawn])
+    assert np.all(out["offset"][drawn] == -1) and np.array_equal(out["offset"][~drawn], sample["offset"][~drawn])
+    # every replaced goal is a stored achieved goal; its episode is uniform (1/8 from each, the sample's own among them)
+    stored = data["ag"].reshape(-1, 2)
+    assert np.all((out["goal"][drawn][:, None] == stored[None]).all(-1).any(1))
+    episode_of_goal = np.round(out["goal"][drawn, 0] / 100.0).astype(int)
+    share = np.bincount(episode_of_goal, minlength=8) / drawn.sum()
+    np.testing.assert_allclose(share, 1 / 8, atol=0.02)
+    assert np.mean(episode_of_goal != sample["ep"][drawn]) > 0.8  # mostly another episode's place
+    np.testing.assert_array_equal(out["reward"], reward(sample["ag_next"], out["goal"], {}))
+    assert out["reward"][drawn].mean() < sample["reward"][drawn].mean()  # far goals: fewer are reached
+
+
 def plain_mixture_log_prob(u, actor_target, obs, subgoals):
     """Eq. (14) over all n subgoals, float32, one forward: log (1/n) sum_t N(u; mu(s, sg_t), sigma(s, sg_t))."""
     n = subgoals.shape[0]
@@ -577,7 +605,8 @@ def test_bad_input_from_the_shell(tmp_path):
 @pytest.mark.parametrize("field, value, needle", [
     ("maze", "Z", "Valid mazes: U, S, Pi"), ("n_subgoals", 0, "positive integer"),
     ("max_episode_steps", 0, "positive integer"), ("success_radius", 0.0, "> 0"), ("batch_size", -1, "positive"),
-    ("relabel_ratio", 1.5, "[0, 1]"), ("gamma", 1.0, "[0, 1)"), ("beta", -0.1, ">= 0"),
+    ("relabel_ratio", 1.5, "[0, 1]"), ("random_goal_ratio", -0.1, "[0, 1]"), ("gamma", 1.0, "[0, 1)"),
+    ("beta", -0.1, ">= 0"),
     ("frame_skip", -2, "positive integer"), ("distance_episodes", -3, ">= 0"), ("success_radius", -1.0, "> 0"),
     ("reward_radius", 0.0, "> 0"), ("prior_eps", -1.0, "[0, 1)"),
 ])
@@ -591,7 +620,7 @@ def test_validate_args_rejects(field, value, needle, capsys):
 @pytest.mark.parametrize("maze", [m for m in am.MAZES if m != "U"])
 def test_tiny_run_of_each_maze_finishes(maze, tmp_path):
     proc = run_in_process("antmaze_gcqs", [*TINY, "--maze", maze.lower(), "--max-episode-steps", "10", "--n-epochs",
-                                           "1", "--no-save-model"], tmp_path)
+                                           "1", "--no-save-model", "--random-goal-ratio", "0.5"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"antmaze_gcqs on AntMaze_{maze}: T=10, obs 29, goal 2, action 8, K=8" in proc.stdout
     (row,) = read_progress(only_run_dir(tmp_path))
