@@ -12,7 +12,9 @@ step and (s, g) of the subgoal step, overall and by the goal's distance from ag[
   the norm of dQ/da at tanh(mu);
 - at (s, g), the two forces on mu in the subgoal step (Eq. 15): |d(beta * KL)/d mu| and |d(-Q)/d mu|, each
   averaged over `--noise-draws` antithetic pairs of draws of u, beside the norm of its standard error (what a force of zero would
-  show; not for a `--beta 0` run);
+  show; not for a `--beta 0` run), the KL taken as the run took it (its `--prior-eps`);
+- at (s, g), the prior that KL pulls toward (Eq. 14, the target actor at the subgoals): the count-weighted mean
+  |tanh(mu_j)| and log-std of its components, and the gap from the policy's action to the nearest component's mode;
 - beside Q at the stored action, the discounted return the stored episode itself got for that goal from step t
   (cut at its end): the exploration's own return, which a critic of a policy no better than it should not exceed
   by much; and the Q of a goal never reached that the number of target updates allows (`target_lag_q`).
