@@ -4,7 +4,8 @@ Docs: docs/antmaze.md#what-the-critic-knows.
 Reads a `checkpoint.pt` of `antmaze_gcqs.py` (or of `gcqs.py`, for a run that learns, as a reference) and, on a
 minibatch drawn from its own replay buffer as training draws it (`make_batch`: relabelled goals g', the episode's
 desired goals g, the subgoals of Eq. 14), reports for the two inputs of Algorithm 1's actor steps, (s, g') of the Q-BC
-step and (s, g) of the subgoal step, overall and by the goal's distance from ag[t] (bins `--edges`):
+step and (s, g) of the subgoal step (and, for a run with `--random-goal-ratio`, for its random goals as a third
+group), overall and by the goal's distance from ag[t] (bins `--edges`):
 - the policy there: |tanh(mu)| and log-std;
 - the critic (min over its twins, as the actor steps use it): Q at the policy's action tanh(mu); over
   `--n-actions` uniform random actions per state, the spread of Q (std, max - min) against the spread of Q from
@@ -230,9 +231,11 @@ def diagnose(ckpt, args):
                                                              np.array_split(np.arange(len(flipped)), 10) if len(part)]}
     report["target_updates"] = int(n_target)
     report["q_unreached_at_target_lag"] = target_lag_q(n_target, run_args["polyak"], run_args["gamma"])
-    relabelled = torch.as_tensor(sample["offset"] > 0)
-    for name, goal, raw_goal, mask in (("relabelled_goal", batch["goal"], sample["goal"], relabelled),
-                                       ("desired_goal", batch["desired_goal"], sample["desired_goal"], None)):
+    groups = [("relabelled_goal", batch["goal"], sample["goal"], torch.as_tensor(sample["offset"] > 0)),
+              ("desired_goal", batch["desired_goal"], sample["desired_goal"], None)]
+    if sample.get("random") is not None and sample["random"].any():  # a run with --random-goal-ratio
+        groups.append(("random_goal", batch["goal"], sample["goal"], torch.as_tensor(sample["random"])))
+    for name, goal, raw_goal, mask in groups:
         x = torch.cat([batch["obs"], goal], -1)
         with torch.no_grad():
             mu, log_std = actor(x)
@@ -258,7 +261,9 @@ def print_report(report):
     print("| goal | distance from ag[t] | n | \\|tanh(mu)\\| | log-std | Q at tanh(mu) | Q std over states | "
           "Q std over random actions | Q max - min | policy beats random | \\|dQ/da\\| | Q at the stored action | "
           "return the episode got |")
-    for name in ("relabelled_goal", "desired_goal"):
+    for name in ("relabelled_goal", "desired_goal", "random_goal"):
+        if name not in report:
+            continue
         for label, row in [("all", report[name]["all"]), *report[name]["by_distance"].items()]:
             if row["n"] == 0:
                 continue

@@ -873,17 +873,20 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     d = load("benchmarks/antmaze_diagnose")
     monkeypatch.chdir(tmp_path)
     am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=32, n_test_rollouts=2,
-                    n_subgoals=8, distance_episodes=0, n_epochs=1))
+                    n_subgoals=8, distance_episodes=0, n_epochs=1, random_goal_ratio=0.5))
     run_dir = only_run_dir(tmp_path)
     args = d.Args(str(run_dir / "checkpoint.pt"), batch_size=64, n_actions=4, noise_draws=2)
     report = d.diagnose(d.load(args.checkpoint), args)
     assert report["target_updates"] == 2 and report["T"] == 20  # 2 cycles x 1 block of 4 updates
     assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.98))
     assert report["edges"] == [2.5, 4.0, 8.0]  # the reward radius (the success radius, 2.5), then the AntMaze bins
-    for name in ("relabelled_goal", "desired_goal"):
+    for name in ("relabelled_goal", "desired_goal", "random_goal"):
         part = report[name]
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
         assert -1.0 / (1 - 0.98) <= part["all"]["realised_return"] <= 0.0
+    # the run's random goals (half of each minibatch) are a group of their own, apart from the future goals
+    assert 16 <= report["random_goal"]["all"]["n"] <= 48
+    assert report["relabelled_goal"]["all"]["n"] + report["random_goal"]["all"]["n"] <= 64
     assert report["desired_goal"]["all"]["n"] == 64 and "grad_beta_kl_norm" in report["desired_goal"]["all"]
     stored = d.upside_down(d.load(args.checkpoint)["buffer"]["data"]["obs"][:4].numpy())
     assert report["upside_down"]["share_of_steps"] == pytest.approx(float(stored.mean()))
