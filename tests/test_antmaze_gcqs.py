@@ -746,6 +746,42 @@ def test_capture_video_top_down(tmp_path):
     assert np.abs(rows[1][:, 48:144].mean((0, 1)) - rows[2][:, 48:144].mean((0, 1))).sum() > 30
 
 
+def test_film_replays_a_saved_actor_to_a_path_cell_with_the_runs_settings(tmp_path, monkeypatch, capsys):
+    """benchmarks/antmaze_film.py: one deterministic episode of a saved actor from the start cell to path cell 2,
+    filmed from above; the same episode played again without a camera, by hand with the run's gear (60, not the
+    default 30) and frame skip, ends at the same distances; a cell off the path stops with a clear message."""
+    imageio = pytest.importorskip("imageio.v3")
+    film = load("benchmarks/antmaze_film")
+    monkeypatch.chdir(tmp_path)
+    am.main(am.Args(maze="U", max_episode_steps=16, n_cycles=1, n_batches=4, batch_size=32, n_test_rollouts=2,
+                    n_subgoals=8, distance_episodes=0, n_epochs=1, gear=60.0))
+    model = only_run_dir(tmp_path) / "best_model.pt"
+    result = film.film(film.Args(str(model), cell=2, gif=str(tmp_path / "cell2.gif")))
+    assert result["frames"] == 16 // am.VIDEO_EVERY and result["T"] == 16 and result["settings"]["gear"] == 60.0
+    frames = imageio.imread(tmp_path / "cell2.gif", index=None)
+    assert frames.shape[1:] == (240, 240, 3) and frames.std() > 10
+    assert json.loads((tmp_path / "cell2.json").read_text())["final_distance"] == result["final_distance"]
+    walls, start = am.maze_cells("U")[:2]
+    assert np.all(np.abs(np.array(result["start_xy"]) - centre(walls, start)) <= NOISE)
+    assert np.all(np.abs(np.array(result["goal_xy"]) - centre(walls, am.corridor_path("U")[1])) <= NOISE)
+
+    ckpt = torch.load(model, weights_only=True)
+    envs = am.make_vec_env("U", 1, 1, 1, 16, frame_skip=10, gear=60.0)
+    actor, obs_norm, goal_norm = am.Actor(29, 2, 8), am.Normalizer(29), am.Normalizer(2)
+    for name, module in (("actor", actor), ("obs_norm", obs_norm), ("goal_norm", goal_norm)):
+        module.load_state_dict(ckpt[name])
+    options = {"reset_cell": np.array(start), "goal_cell": np.array(am.corridor_path("U")[1])}
+    args = am.resolve_defaults(am.Args())
+    _, stats = am.rollout(envs, 16, actor, obs_norm, goal_norm, args, np.random.default_rng(1), torch.device("cpu"),
+                          False, options)
+    assert stats["final_distance"][0] == result["final_distance"]
+    assert stats["min_distance"][0] == result["min_distance"]
+    envs.close()
+    with pytest.raises(SystemExit) as exc:
+        film.film(film.Args(str(model), cell=7))
+    assert exc.value.code == 2 and "cells 1 (next to the start) to 6" in capsys.readouterr().err
+
+
 def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     """benchmarks/antmaze_levels.py: the zero-action and random-action levels of the script's own evaluation, once
     per setting (the cache answers the second time), and the success-against-path-cell figure of a run."""
