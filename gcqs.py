@@ -91,6 +91,9 @@ class Args:
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
     prior_eps: float = 0.0
     """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
+    prior_min_log_std: Optional[float] = None
+    """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own); bounds the KL's pull
+    on mu, beta |mu - mu_j| / sigma_j^2"""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
@@ -503,6 +506,8 @@ def update(batch, subgoals, actor, actor_target, critic, critic_target, actor_op
         row_sample = subgoals["row_sample"]
         x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)  # (R, in)
         prior_mu, prior_log_std = prior_forward(actor_target, x_sg, prior_dtype, args.prior_chunk_rows)
+        if args.prior_min_log_std is not None:  # narrow components pull mu by 1 / sigma_j^2: floor their spread
+            prior_log_std = prior_log_std.clamp(min=args.prior_min_log_std)
         kl = kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, subgoals["log_weight"],
                          args.prior_eps)
         if not has_prior.all():
@@ -788,6 +793,8 @@ def validate_args(args):
               (("beta", "bc_coef", "noise_eps", "env_action_noise", "subgoal_merge_tol"), lambda v: v >= 0.0,
                "must be >= 0"),
               (("prior_eps",), lambda v: 0.0 <= v < 1.0, "must be in [0, 1) (0: the exact log density)"),
+              (("prior_min_log_std",), lambda v: v is None or -20.0 <= v <= 2.0,
+               "must be in [-20, 2], the actor's log-std range (or left out: the prior's own)"),
               (("actor_lr", "critic_lr", "dist_timeout_s"), lambda v: v > 0.0, "must be > 0"),
               (("sync_check_every",), lambda v: v >= 0, "must be >= 0 (0: only before each checkpoint)")]
     for names, ok, rule in checks:

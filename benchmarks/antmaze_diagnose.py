@@ -122,11 +122,12 @@ def target_lag_q(n_target_updates, polyak, gamma):
     return -1.0 + gamma * target
 
 
-def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noise_draws, generator, prior_eps=0.0):
+def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noise_draws, generator, prior_eps=0.0,
+                 prior_min_log_std=None):
     """The subgoal step's pull on mu per state at (s, g), u = mu + sigma * eps as there: the norms of d(beta * KL)/d mu
     and d(-Q)/d mu averaged over `noise_draws` antithetic pairs (eps, -eps), and of their standard errors (the norm a pull of zero
     would show: one draw is mostly noise, with sigma near 1 about beta * sqrt(act_dim) whatever the prior); the KL as
-    the run takes it (its `--prior-eps`). And the prior's own actions: |tanh(mu_j)| and log-std over each state's
+    the run takes it (its `--prior-eps`, `--prior-min-log-std`). And the prior's own actions: |tanh(mu_j)| and log-std over each state's
     subgoals (weighted by their counts), and the distance from tanh(mu) at g to the nearest subgoal's tanh(mu_j)."""
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
     with torch.no_grad():
@@ -135,6 +136,8 @@ def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noi
     x_sg = torch.cat([batch["obs"][row_sample], subgoals["subgoal"]], -1)
     with torch.no_grad():
         prior_mu, prior_log_std = module.prior_forward(actor_target, x_sg, torch.float32, 4096)
+        if prior_min_log_std is not None:
+            prior_log_std = prior_log_std.clamp(min=prior_min_log_std)
     sums = {name: [torch.zeros_like(mu0), torch.zeros_like(mu0)] for name in ("beta_kl", "neg_q")}
     kl_mean = torch.zeros(len(mu0))
     for _ in range(noise_draws):
@@ -246,7 +249,8 @@ def diagnose(ckpt, args):
                       data["ag"][sample["ep"]], raw_goal, sample["t"], run_args["gamma"], compute_reward))}
         if name == "desired_goal" and run_args["beta"] > 0:
             values.update(step2_forces(actor, nets["actor_target"], critic, batch, subgoals, module,
-                                       run_args["beta"], args.noise_draws, generator, run_args.get("prior_eps", 0.0)))
+                                       run_args["beta"], args.noise_draws, generator, run_args.get("prior_eps", 0.0),
+                                       run_args.get("prior_min_log_std")))
         distance = torch.as_tensor(np.linalg.norm(raw_goal - ag_now, axis=-1))
         mask = torch.ones(args.batch_size, dtype=torch.bool) if mask is None else mask
         report[name] = {"all": summary(values, mask),

@@ -608,7 +608,7 @@ def test_bad_input_from_the_shell(tmp_path):
     ("relabel_ratio", 1.5, "[0, 1]"), ("random_goal_ratio", -0.1, "[0, 1]"), ("gamma", 1.0, "[0, 1)"),
     ("beta", -0.1, ">= 0"),
     ("frame_skip", -2, "positive integer"), ("distance_episodes", -3, ">= 0"), ("success_radius", -1.0, "> 0"),
-    ("reward_radius", 0.0, "> 0"), ("prior_eps", -1.0, "[0, 1)"),
+    ("reward_radius", 0.0, "> 0"), ("prior_eps", -1.0, "[0, 1)"), ("prior_min_log_std", -21.0, "[-20, 2]"),
 ])
 def test_validate_args_rejects(field, value, needle, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -60,7 +60,7 @@ def test_validate_args_rejects(script, field, value, needle, capsys):
     ("beta", -0.5, ">= 0"), ("bc_coef", -1.0, ">= 0"), ("subgoal_fraction", 0.0, "(0, 1]"),
     ("subgoal_fraction", 1.5, "(0, 1]"), ("env_action_noise", -1.0, ">= 0"),
     ("subgoal_merge_tol", -1e-6, ">= 0"), ("prior_chunk_rows", 0, "positive integer"),
-    ("prior_eps", -1e-16, "[0, 1)"), ("prior_eps", 1.0, "[0, 1)"),
+    ("prior_eps", -1e-16, "[0, 1)"), ("prior_eps", 1.0, "[0, 1)"), ("prior_min_log_std", 3.0, "[-20, 2]"),
 ])
 def test_validate_args_rejects_gcqs_only(field, value, needle, capsys):
     m = load("gcqs")

@@ -339,6 +339,31 @@ def test_update_moves_online_nets_only(beta):
         assert losses["kl"].item() != 0.0
 
 
+def test_prior_min_log_std_floors_the_priors_spread_in_the_kl_step():
+    """--prior-min-log-std: the subgoal step's KL against a prior of narrow components (log-std -5) floored at -1 is
+    the KL against the same components at log-std -1 (same draws, critic held still so that only the prior differs);
+    a floor below the components' spread (-20) changes nothing, bit for bit; the floor lowers the KL by orders."""
+
+    def step(target_log_std, floor):
+        batch, subgoals, actor, actor_t, critic, critic_t, _ = make_update_inputs()
+        with torch.no_grad():
+            actor_t.log_std.weight.zero_(), actor_t.log_std.bias.fill_(target_log_std)
+        actor_opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+        critic_opt = torch.optim.Adam(critic.parameters(), lr=0.0)  # the critic step moves nothing
+        torch.manual_seed(7)
+        losses = gcqs.update(batch, subgoals, actor, actor_t, critic, critic_t, actor_opt, critic_opt,
+                             gcqs.Args(beta=0.2, prior_min_log_std=floor))
+        return losses, [p.detach().clone() for p in actor.parameters()]
+
+    (exact, exact_actor), (floored, floored_actor) = step(-5.0, None), step(-5.0, -1.0)
+    (wide, wide_actor), (no_op, no_op_actor) = step(-1.0, None), step(-5.0, -20.0)
+    torch.testing.assert_close(floored["kl"], wide["kl"], rtol=1e-6, atol=1e-6)
+    assert all(torch.allclose(a, b, atol=1e-7) for a, b in zip(floored_actor, wide_actor))
+    assert all(torch.equal(no_op[k], exact[k]) for k in exact) and all(
+        torch.equal(a, b) for a, b in zip(no_op_actor, exact_actor))
+    assert exact["kl"] > 100 * floored["kl"].abs() and exact["kl"] > 1e3
+
+
 def test_critic_target_is_clipped_and_loss_falls():
     """The critic alone, regressed on a fixed batch, drives the Eq. (6) loss down; Q stays in the
     clipped range [-1/(1-gamma), 0] that the target lives in."""
