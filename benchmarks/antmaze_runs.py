@@ -30,8 +30,8 @@ import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = ("maze", "max_episode_steps", "success_radius", "reward_radius", "frame_skip", "gear", "train_start",
-            "subgoals", "beta", "gamma", "bc_coef", "prior_eps", "random_goal_ratio", "batch_size", "n_subgoals",
-            "num_envs", "n_update_blocks", "distance_episodes")
+            "subgoals", "beta", "gamma", "bc_coef", "prior_eps", "prior_min_log_std", "random_goal_ratio", "batch_size",
+            "n_subgoals", "num_envs", "n_update_blocks", "distance_episodes")
 
 
 @dataclass
