@@ -127,8 +127,9 @@ def step2_forces(actor, actor_target, critic, batch, subgoals, module, beta, noi
     """The subgoal step's pull on mu per state at (s, g), u = mu + sigma * eps as there: the norms of d(beta * KL)/d mu
     and d(-Q)/d mu averaged over `noise_draws` antithetic pairs (eps, -eps), and of their standard errors (the norm a pull of zero
     would show: one draw is mostly noise, with sigma near 1 about beta * sqrt(act_dim) whatever the prior); the KL as
-    the run takes it (its `--prior-eps`, `--prior-min-log-std`). And the prior's own actions: |tanh(mu_j)| and log-std over each state's
-    subgoals (weighted by their counts), and the distance from tanh(mu) at g to the nearest subgoal's tanh(mu_j)."""
+    the run takes it (its `--prior-eps`, `--prior-min-log-std`). And the prior's own actions: |tanh(mu_j)| and
+    log-std over each state's subgoals (weighted by their counts), and the distance from tanh(mu) at g to the nearest
+    subgoal's tanh(mu_j)."""
     x_g = torch.cat([batch["obs"], batch["desired_goal"]], -1)
     with torch.no_grad():
         mu0, log_std = actor(x_g)
