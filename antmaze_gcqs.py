@@ -13,10 +13,13 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
 - One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
 - Rewards: the Fetch tasks' -1 / 0 at `--reward-radius` (default: the success radius; gymnasium's: 0 / 1).
-- `--random-goal-ratio` (not in the paper; default 0): that share of goals from random stored episodes, after HER.
+- `--random-goal-ratio` (not in the paper; default 0.3): that share of goals from random stored episodes, after HER.
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
-- Eq. (14)'s prior: K = `--n-subgoals` draws with replacement from the allowed achieved goals, not all T+1 (unbiased).
-- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates, 10 test episodes (then 10 per path cell).
+- Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
+- Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -1
+  (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
+- gamma 0.99 (BEAG's; the paper's 0.98); a cycle's 40 updates in 4 blocks, so 4 target updates (Table 1: one).
+- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates (4 blocks of 10), 10 test episodes, 10 per path cell.
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
 import csv
@@ -84,16 +87,16 @@ class Args:
     """collect/update cycles per epoch (Table 1)"""
     num_envs: int = 2
     """episodes collected per cycle, in parallel envs (Table 1: 2 per worker; per worker under torchrun)"""
-    n_batches: int = 40
+    n_batches: int = 10
     """gradient updates in one block; the target networks take a Polyak step after each block"""
-    n_update_blocks: int = 1
-    """blocks of `n_batches` updates per cycle (gcqs.py's flag; the paper's GPU runs: 13)"""
-    batch_size: int = 1024
+    n_update_blocks: int = 4
+    """blocks of `n_batches` updates per cycle: 40 updates, 4 target steps (Table 1: 1 block of 40, docs/antmaze.md)"""
+    batch_size: int = 256
     """minibatch size of one update (Table 1: 256 per worker with 16 workers; its base code: 1024)"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (Table 1), stored as whole episodes: 160 MiB at any T (docs/speed.md)"""
-    gamma: float = 0.98
-    """discount factor"""
+    gamma: float = 0.99
+    """discount factor (BEAG's; the paper's 0.98 leaves far goals within the critic's error: docs/antmaze.md)"""
     polyak: float = 0.95
     """target <- polyak * target + (1 - polyak) * online, after each block of updates"""
     actor_lr: float = 1e-3
@@ -104,21 +107,21 @@ class Args:
     """width of the 3 hidden layers of actor and critic"""
     relabel_ratio: float = 0.8
     """probability that a sampled transition's goal is relabelled with a future achieved goal"""
-    random_goal_ratio: float = 0.0
+    random_goal_ratio: float = 0.3
     """fraction of the minibatch's goals then replaced by an achieved goal of a random stored episode and time (0: the
     paper's future goals only); such goals join walks that no single episode holds"""
     beta: float = 0.2
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
-    prior_eps: float = 0.0
+    prior_eps: float = 1e-16
     """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
-    prior_min_log_std: Optional[float] = None
+    prior_min_log_std: Optional[float] = -1.0
     """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own); bounds the KL's pull
-    on mu, beta |mu - mu_j| / sigma_j^2"""
+    on mu, beta |mu - mu_j| / sigma_j^2 (not in the paper; without it the policy stands still: docs/antmaze.md)"""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
     """Eq. (12)'s BC action: tanh(mu), or a sample as the public code (sigma -> 0: docs/results-fetchpush.md)"""
-    n_subgoals: int = 64
+    n_subgoals: int = 16
     """K, subgoals per sample in Eq. (14)'s prior, drawn with replacement: <= B*K rows per update (docs/speed.md)"""
     subgoals: Literal["all", "future", "ahead"] = "all"
     """Eq. (14)'s subgoals at t: all ag[0..T] (public code), future ag[t+1..T], ahead: future less what ag[t] reaches"""

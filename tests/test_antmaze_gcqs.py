@@ -18,8 +18,8 @@ am = load("antmaze_gcqs")
 gcqs = load("gcqs")
 TIMING = {"wall_s", "rollout_s", "update_s", "eval_s", "distance_eval_s"}
 # A whole run in seconds: 20-step episodes, 2 cycles of 2 episodes, 4 updates of 32 samples, 2 episodes per path cell.
-TINY = ["--max-episode-steps", "20", "--n-cycles", "2", "--n-batches", "4", "--batch-size", "32",
-        "--n-test-rollouts", "2", "--n-subgoals", "8", "--distance-episodes", "2"]
+TINY = ["--max-episode-steps", "20", "--n-cycles", "2", "--n-batches", "4", "--n-update-blocks", "1",
+        "--batch-size", "32", "--n-test-rollouts", "2", "--n-subgoals", "8", "--distance-episodes", "2"]
 NOISE = 0.25 * am.CELL_SIZE  # gymnasium's position noise around a cell's centre
 
 
@@ -198,8 +198,9 @@ def test_training_reward_at_reward_radius_success_at_success_radius(tmp_path, mo
     monkeypatch.setattr(am, "make_batch", spy_batch)
     monkeypatch.setattr(am, "rollout", spy_rollout)
     monkeypatch.chdir(tmp_path)
-    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=64, n_test_rollouts=2,
-                    n_subgoals=8, distance_episodes=0, n_epochs=1, reward_radius=0.02, save_model=False))
+    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, n_update_blocks=1, batch_size=64,
+                    n_test_rollouts=2, n_subgoals=8, distance_episodes=0, n_epochs=1, reward_radius=0.02,
+                    save_model=False))
     gap = np.concatenate([np.linalg.norm(s["goal"] - s["ag_next"], axis=-1) for s in samples])
     reward = np.concatenate([s["reward"] for s in samples])
     np.testing.assert_array_equal(reward, np.where(gap <= 0.02, 0.0, -1.0))
@@ -545,7 +546,7 @@ def test_update_equals_gcqs(bc_action):
         actor_t, critic_t = m.Actor(29, 2, 8, 64), m.Critic(29, 2, 8, 64)
         actor_t.load_state_dict(actor.state_dict()), critic_t.load_state_dict(critic.state_dict())
         opts = torch.optim.Adam(actor.parameters(), 1e-3), torch.optim.Adam(critic.parameters(), 1e-3)
-        args = m.Args(beta=0.2, bc_action=bc_action)
+        args = m.Args(beta=0.2, bc_action=bc_action, gamma=0.98, prior_eps=1e-16, prior_min_log_std=-1.0)  # as set
         losses = [m.update(batch, subgoals, actor, actor_t, critic, critic_t, *opts, args, torch.float32)
                   for _ in range(3)]
         m.soft_update(actor_t, actor, 0.95)
@@ -753,8 +754,8 @@ def test_film_replays_a_saved_actor_to_a_path_cell_with_the_runs_settings(tmp_pa
     imageio = pytest.importorskip("imageio.v3")
     film = load("benchmarks/antmaze_film")
     monkeypatch.chdir(tmp_path)
-    am.main(am.Args(maze="U", max_episode_steps=16, n_cycles=1, n_batches=4, batch_size=32, n_test_rollouts=2,
-                    n_subgoals=8, distance_episodes=0, n_epochs=1, gear=60.0))
+    am.main(am.Args(maze="U", max_episode_steps=16, n_cycles=1, n_batches=4, n_update_blocks=1, batch_size=32,
+                    n_test_rollouts=2, n_subgoals=8, distance_episodes=0, n_epochs=1, gear=60.0))
     model = only_run_dir(tmp_path) / "best_model.pt"
     result = film.film(film.Args(str(model), cell=2, gif=str(tmp_path / "cell2.gif")))
     assert result["frames"] == 16 // am.VIDEO_EVERY and result["T"] == 16 and result["settings"]["gear"] == 60.0
@@ -908,18 +909,18 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     both forces of the subgoal step; a missing file or a saved model without buffer stop with a clear message."""
     d = load("benchmarks/antmaze_diagnose")
     monkeypatch.chdir(tmp_path)
-    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, batch_size=32, n_test_rollouts=2,
-                    n_subgoals=8, distance_episodes=0, n_epochs=1, random_goal_ratio=0.5))
+    am.main(am.Args(maze="U", max_episode_steps=20, n_cycles=2, n_batches=4, n_update_blocks=1, batch_size=32,
+                    n_test_rollouts=2, n_subgoals=8, distance_episodes=0, n_epochs=1, random_goal_ratio=0.5))
     run_dir = only_run_dir(tmp_path)
     args = d.Args(str(run_dir / "checkpoint.pt"), batch_size=64, n_actions=4, noise_draws=2)
     report = d.diagnose(d.load(args.checkpoint), args)
     assert report["target_updates"] == 2 and report["T"] == 20  # 2 cycles x 1 block of 4 updates
-    assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.98))
+    assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.99))  # gamma 0.99
     assert report["edges"] == [2.5, 4.0, 8.0]  # the reward radius (the success radius, 2.5), then the AntMaze bins
     for name in ("relabelled_goal", "desired_goal", "random_goal"):
         part = report[name]
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
-        assert -1.0 / (1 - 0.98) <= part["all"]["realised_return"] <= 0.0
+        assert -1.0 / (1 - 0.99) <= part["all"]["realised_return"] <= 0.0
     # the run's random goals (half of each minibatch) are a group of their own, apart from the future goals
     assert 16 <= report["random_goal"]["all"]["n"] <= 48
     assert report["relabelled_goal"]["all"]["n"] + report["random_goal"]["all"]["n"] <= 64

@@ -19,7 +19,7 @@ TIMING = {"wall_s", "rollout_s", "update_s", "eval_s"}
 SHARED = ["actor", "critic", "actor_target", "critic_target", "actor_optimizer", "critic_optimizer",
           "obs_norm", "goal_norm"]
 TINY_ANTMAZE = ["--max-episode-steps", "20", "--n-cycles", "2", "--num-envs", "2", "--n-batches", "4",
-                "--batch-size", "32", "--n-test-rollouts", "2", "--n-subgoals", "8"]
+                "--n-update-blocks", "1", "--batch-size", "32", "--n-test-rollouts", "2", "--n-subgoals", "8"]
 TINY_OF = {name: TINY_ANTMAZE if name == "antmaze_gcqs" else TINY for name in TWIN_SCRIPTS}
 N_CYCLES, NUM_ENVS, T = 2, 2, 50
 
