@@ -15,8 +15,8 @@ not a test). Docs: this docstring and antmaze_gcqs.py's.
    budget; its Fig. 7 follows BEAG's benchmark, whose U-maze script runs 100 epochs x 15 cycles of
    600-step episodes plus 200 initial episodes: 1.02M env steps if a cycle collects one episode
    (`--paper-env-steps`),
-   costed at this script's 40 updates per 1000 env steps, and with 13 update blocks (gcqs.py's
-   GPU form).
+   costed at this script's 40 updates per 1000 env steps, and with 13 times Table 1's 40 updates per cycle
+   (gcqs.py's GPU form, 13 update blocks of 40).
 
 python benchmarks/antmaze_speed.py --k-table --out benchmarks/out/antmaze_k_table.json
 python benchmarks/antmaze_speed.py --epochs 2 --n-cycles 5 --png --out benchmarks/out/antmaze_speed_short.json
@@ -208,7 +208,8 @@ def run_epochs(args):
 
 def costs(rows, n_cycles, paper_env_steps):
     """Per-epoch and per-cycle seconds, and the paper's budget in hours at those rates."""
-    T, num_envs, n_batches = am.EPISODE_STEPS["U"], am.Args().num_envs, am.Args().n_batches
+    T, num_envs = am.EPISODE_STEPS["U"], am.Args().num_envs
+    n_batches = am.Args().n_batches * am.Args().n_update_blocks  # updates per cycle (40 in 4 blocks of 10)
     first = rows[1:] or rows  # the first epoch also builds the environments and fills fresh pages
     rollout = np.mean([float(r["rollout_s"]) for r in first])
     update = np.mean([float(r["update_s"]) for r in first])
@@ -227,7 +228,7 @@ def costs(rows, n_cycles, paper_env_steps):
         "env_steps_per_s_in_rollouts": steps_per_epoch / rollout,
         "paper_budget": {"env_steps": paper_env_steps, "cycles": cycles, "updates": cycles * n_batches,
                          "default_epochs": default_epochs, "hours": hours,
-                         "hours_with_13_update_blocks": (paper_env_steps * (rollout + 13 * update) / steps_per_epoch
+                         "hours_with_13x_the_updates": (paper_env_steps * (rollout + 13 * update) / steps_per_epoch
                                                          + default_epochs * eval_s) / 3600},
     }
 
