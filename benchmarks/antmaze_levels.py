@@ -8,10 +8,15 @@ Docs: docs/antmaze.md#success-against-distance.
    `--cache` (benchmarks/results/antmaze/chance_levels.json), keyed by the settings; `--recompute` redoes them.
 2. The figure (`--runs`): success rate against path cell (1 = next to the start cell, N = the goal cell) for
    selected epochs of each run's progress.csv (`--epochs`; default the first, middle and last), with the two
-   chance levels of the run's settings (read from its best_model.pt / checkpoint.pt, else this command's flags).
+   chance levels of the run's settings (read from its best_model.pt / checkpoint.pt, or the manifest.json that
+   `antmaze_runs.py` keeps beside a kept run's progress.csv, else this command's flags).
+3. `--curves`: the same runs against env steps instead, one panel per path cell, then the test pair's success and
+   final distance, each run a line, with the chance levels of the first run's settings (at the test pair those of
+   its goal cell, the same start and goal cells in other episodes).
 
 python benchmarks/antmaze_levels.py --maze U
 python benchmarks/antmaze_levels.py --runs runs/AntMaze_U__antmaze_gcqs__1__1700000000 --png benchmarks/figures/x.png
+python benchmarks/antmaze_levels.py --curves --runs benchmarks/results/antmaze/U/default_seed1 --png curves.png
 """
 import csv
 import json
@@ -58,8 +63,12 @@ class Args:
     """the cached levels, keyed by their settings"""
     recompute: bool = False
     """if toggled, compute the levels again even where the cache has them"""
+    curves: bool = False
+    """if toggled, draw `--runs` against env steps: success at each path cell, the test pair's success and distance"""
+    labels: tuple[str, ...] = ()
+    """with --curves, one legend label per run (default: the run folders' names)"""
     png: Optional[str] = None
-    """the figure's path; default: benchmarks/figures/antmaze_{maze}_path_cells.png"""
+    """the figure's path; default: benchmarks/figures/antmaze_{maze}_path_cells.png (--curves: ..._curves.png)"""
 
 
 class ZeroActor(torch.nn.Module):
@@ -149,6 +158,9 @@ def run_settings(run, fallback):
             saved.setdefault("frame_skip", 5)  # a run from before the flag
             saved.setdefault("gear", 150.0)  # a run from before the flag: gymnasium's motors
             return folder, rows, resolved({key: saved.get(key, fallback[key]) for key in SETTINGS})
+    if (folder / "manifest.json").exists():  # a kept run (antmaze_runs.py): the settings it resolved
+        saved = json.loads((folder / "manifest.json").read_text())
+        return folder, rows, resolved({key: saved.get(key, fallback[key]) for key in SETTINGS})
     return folder, rows, fallback
 
 
@@ -184,10 +196,67 @@ def draw(runs, epochs, cache, recompute, fallback, path):
     print(f"written to {path}")
 
 
+def draw_curves(runs, labels, cache, recompute, fallback, path):
+    """Each run's success at every path cell, and the test pair's success and final distance, against env steps,
+    with the zero- and random-action levels of the first run's settings; returns what was drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    loaded = [run_settings(run, fallback) for run in runs]
+    chance = levels(loaded[0][2], cache, recompute)
+    n = len(chance["cells"])
+    panels = [(f"success_cell_{k}", f"path cell {k}" + (" (the goal cell)" if k == n else ""), "success rate")
+              for k in range(1, n + 1)]
+    panels += [("success_rate", "test pair: start to goal cell", "success rate"),
+               ("final_distance", "test pair: final distance to the goal", "distance")]
+    level_of = {f"success_cell_{k}": (chance["zero"]["success"][k - 1], chance["random"]["success"][k - 1])
+                for k in range(1, n + 1)}
+    level_of["success_rate"] = (chance["zero"]["success"][-1], chance["random"]["success"][-1])
+    level_of["final_distance"] = (chance["zero"]["final_distance"][-1], chance["random"]["final_distance"][-1])
+    columns = (len(panels) + 1) // 2
+    fig, axes = plt.subplots(2, columns, figsize=(3.6 * columns, 6.4), squeeze=False)
+    drawn = {"levels": level_of, "runs": {}}
+    for (folder, rows, _), label in zip(loaded, labels or [Path(run).name for run in runs]):
+        if "success_cell_1" not in rows[0]:
+            raise SystemExit(f"{folder}: progress.csv has no success_cell_k columns (a run with --distance-episodes 0)")
+        steps = [int(row["env_steps"]) / 1e6 for row in rows]
+        drawn["runs"][label] = {"env_steps_M": steps}
+        for ax, (column, _, _) in zip(axes.flat, panels):
+            values = [float(row[column]) for row in rows]
+            drawn["runs"][label][column] = values
+            ax.plot(steps, values, marker=".", label=label)
+    for ax, (column, title, ylabel) in zip(axes.flat, panels):
+        zero, uniform = level_of[column]
+        ax.axhline(zero, color="k", linestyle="--", linewidth=1, label="zero actions")
+        ax.axhline(uniform, color="k", linestyle=":", linewidth=1, label="random actions")
+        ax.set(title=title, xlabel="env steps (M)", ylabel=ylabel)
+        if ylabel == "success rate":
+            ax.set_ylim(-0.05, 1.05)
+        ax.title.set_fontsize(9)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(key_of(loaded[0][2]), fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"written to {path}")
+    return drawn
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     settings = resolved({key: getattr(args, key) for key in SETTINGS})
-    if args.runs:
+    if args.labels and len(args.labels) != len(args.runs):
+        raise SystemExit(f"--labels: {len(args.labels)} labels for {len(args.runs)} runs; give one per run")
+    if args.curves:
+        if not args.runs:
+            raise SystemExit("--curves draws runs: give them with --runs")
+        png = args.png or str(ROOT / "benchmarks" / "figures" / f"antmaze_{settings['maze']}_curves.png")
+        draw_curves(args.runs, args.labels, args.cache, args.recompute, settings, png)
+    elif args.runs:
         png = args.png or str(ROOT / "benchmarks" / "figures" / f"antmaze_{settings['maze']}_path_cells.png")
         draw(args.runs, args.epochs, args.cache, args.recompute, settings, png)
     else:

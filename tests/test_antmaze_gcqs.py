@@ -818,6 +818,45 @@ def test_chance_levels_are_cached_by_setting_and_drawn(tmp_path, monkeypatch):
     assert figure.stat().st_size > 10_000
 
 
+def test_curves_draw_each_runs_columns_against_env_steps_with_the_levels_of_its_manifest(tmp_path, monkeypatch):
+    """benchmarks/antmaze_levels.py --curves: per run the path cells' success, the test pair's success and final
+    distance against env steps as in its progress.csv; the chance levels those of the settings in the run's
+    manifest.json (seed 2 here, not this command's seed 1), the goal cell's standing in at the test pair."""
+    levels = load("benchmarks/antmaze_levels")
+    asked = []
+
+    def fake_levels(settings):
+        asked.append(settings)
+        return {"cells": [[0, 0]] * 6,
+                "zero": {"success": [0.0] * 6, "final_distance": [4.0, 8.0, 9.0, 10.0, 11.0, 12.5]},
+                "random": {"success": [0.3, 0.1, 0, 0, 0, 0.05], "final_distance": [3.7, 7.3, 8.4, 9.0, 10.0, 12.0]}}
+
+    monkeypatch.setattr(levels, "compute_levels", fake_levels)
+    runs = []
+    for seed in (2, 3):
+        run = tmp_path / f"run_seed{seed}"
+        run.mkdir()
+        (run / "manifest.json").write_text(json.dumps({"maze": "U", "seed": seed, "gear": 30.0, "frame_skip": 10,
+                                                       "success_radius": 2.5, "distance_episodes": 10}))
+        cols = ["epoch", "env_steps", "success_rate", "final_distance"] + [f"success_cell_{k}" for k in range(1, 7)]
+        lines = [",".join(cols)] + [",".join(str(v) for v in [e, 50_000 * e, 0.0, 8.0 - e * seed / 10]
+                                             + [round(min(1.0, e * seed / (10 * k)), 3) for k in range(1, 7)])
+                                    for e in (1, 2, 3)]
+        (run / "progress.csv").write_text("\n".join(lines) + "\n")
+        runs.append(str(run))
+    fallback = levels.resolved({"maze": "U", "max_episode_steps": None, "frame_skip": None, "gear": None,
+                                "success_radius": None, "distance_episodes": 10, "seed": 1})
+    figure = tmp_path / "curves.png"
+    drawn = levels.draw_curves(runs, ("a", "b"), str(tmp_path / "cache.json"), False, fallback, str(figure))
+    assert figure.stat().st_size > 10_000 and [a["seed"] for a in asked] == [2]  # the first run's own settings
+    assert drawn["runs"]["a"]["env_steps_M"] == [0.05, 0.1, 0.15]
+    assert drawn["runs"]["b"]["success_cell_1"] == [0.3, 0.6, 0.9] and drawn["runs"]["b"]["success_cell_2"] == [
+        0.15, 0.3, 0.45]
+    assert drawn["runs"]["a"]["final_distance"] == pytest.approx([7.8, 7.6, 7.4])
+    assert drawn["levels"]["success_cell_1"] == (0.0, 0.3) and drawn["levels"]["success_rate"] == (0.0, 0.05)
+    assert drawn["levels"]["final_distance"] == (12.5, 12.0)
+
+
 class TwinQuadratic(torch.nn.Module):
     """Q1 = -|a - c|^2 and Q2 = Q1 + 1, so the min over the twins (what the actor steps read) is Q1."""
 
