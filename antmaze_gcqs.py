@@ -12,7 +12,8 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Training: a goal in a random free cell from a start in another (`--train-start fixed`: from the test start cell).
 - Test: the layout's start cell to its goal cell; and to each cell along the corridor (`--distance-episodes`).
 - One goal per episode of T steps (`continuing_task=True, reset_target=False`); success: within the radius at any step.
-- Rewards: the Fetch tasks' -1 / 0 at `--reward-radius` (default: the success radius; gymnasium's: 0 / 1).
+- Rewards: the Fetch tasks' -1 / 0 at `--reward-radius` (0.45, gymnasium's radius, or the success radius where
+  smaller; gymnasium's rewards: 0 / 1).
 - `--random-goal-ratio` (not in the paper; default 0.3): that share of goals from random stored episodes, after HER.
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
@@ -74,7 +75,8 @@ class Args:
     success_radius: Optional[float] = None
     """distance to the goal counted as reached; default: U, S, Pi, Omega 2.5 (the benchmark's at cell 4), others 0.45"""
     reward_radius: Optional[float] = None
-    """the training reward's radius (0 within it of the goal g or g', else -1); default: --success-radius"""
+    """the training reward's radius (0 within it of the goal g or g', else -1); default: 0.45, or --success-radius
+    where smaller (at 2.5, 97 % of relabelled samples are rewarded at their first step: docs/antmaze.md)"""
     frame_skip: Optional[int] = None
     """MuJoCo steps of 0.01 s per env step; default: U, S, Pi, Omega 10 (the benchmark's 0.1 s), else 5 (gymnasium's)"""
     gear: Optional[float] = None
@@ -199,6 +201,7 @@ BENCHMARK = ("U", "S", "Pi", "Omega")  # the benchmark's radius and ant step; gy
 SUCCESS_RADIUS = {maze: 2.5 if maze in BENCHMARK else 0.45 for maze in MAZES}  # 2.5: HIGL's U, BEAG's AntMazeSmall
 FRAME_SKIP = {maze: 10 if maze in BENCHMARK else 5 for maze in MAZES}  # x 0.01 s: 0.1 s (HIRO's ant), 0.05 s
 GEAR = {maze: 30.0 if maze in BENCHMARK else 150.0 for maze in MAZES}  # HIRO's motors: ctrl +-30, gear 1
+REWARD_RADIUS = 0.45  # the training reward's, where the success radius is larger: gymnasium's radius
 CELL_SIZE = 4.0  # gymnasium-robotics' maze_size_scaling for the ant
 VIDEO_EVERY = 4  # one frame every 4 env steps (0.4 s of ant time at frame skip 10, 0.2 s at 5)
 
@@ -226,7 +229,7 @@ def resolve_defaults(args):
     if args.gear is None:
         args.gear = GEAR[args.maze]
     if args.reward_radius is None:
-        args.reward_radius = args.success_radius
+        args.reward_radius = min(REWARD_RADIUS, args.success_radius)
     return args
 
 

@@ -232,7 +232,8 @@ def test_per_maze_radius_frame_skip_and_the_env_step():
     args = am.resolve_defaults(am.Args(maze="S", success_radius=0.45, frame_skip=5))
     assert (args.success_radius, args.frame_skip, args.reward_radius) == (0.45, 5, 0.45)  # the reward's follows
     assert [am.resolve_defaults(am.Args(maze=m, reward_radius=r)).reward_radius
-            for m, r in [("U", None), ("UMaze", None), ("U", 0.3)]] == [2.5, 0.45, 0.3]
+            for m, r in [("U", None), ("UMaze", None), ("U", 0.3), ("U", 1.0)]] == [0.45, 0.45, 0.3, 1.0]
+    assert am.resolve_defaults(am.Args(maze="U", success_radius=0.2)).reward_radius == 0.2  # never above success
     for maze, frame_skip, dt in [("U", None, 0.1), ("Omega", None, 0.1), ("UMaze", None, 0.05), ("U", 5, 0.05)]:
         env = am.make_env(maze, 3, False, frame_skip=frame_skip)()
         ant = env.unwrapped.ant_env
@@ -955,7 +956,7 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     report = d.diagnose(d.load(args.checkpoint), args)
     assert report["target_updates"] == 2 and report["T"] == 20  # 2 cycles x 1 block of 4 updates
     assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.99))  # gamma 0.99
-    assert report["edges"] == [2.5, 4.0, 8.0]  # the reward radius (the success radius, 2.5), then the AntMaze bins
+    assert report["edges"] == [0.45, 1.0, 2.0, 4.0, 8.0]  # the reward radius (default 0.45), then the AntMaze bins
     for name in ("relabelled_goal", "desired_goal", "random_goal"):
         part = report[name]
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
