@@ -17,7 +17,7 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - `--random-goal-ratio` (not in the paper; default 0.3): that share of goals from random stored episodes, after HER.
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
-- Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -1
+- Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -0.5
   (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
 - gamma 0.99 (BEAG's; the paper's 0.98); a cycle's 40 updates in 4 blocks, so 4 target updates (Table 1: one).
 - Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates (4 blocks of 10), 10 test episodes, 10 per path cell.
@@ -116,7 +116,7 @@ class Args:
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
     prior_eps: float = 1e-16
     """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
-    prior_min_log_std: Optional[float] = -1.0
+    prior_min_log_std: Optional[float] = -0.5
     """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own); bounds the KL's pull
     on mu, beta |mu - mu_j| / sigma_j^2 (not in the paper; without it the policy stands still: docs/antmaze.md)"""
     bc_coef: float = 1.0
