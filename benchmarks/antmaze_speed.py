@@ -209,7 +209,7 @@ def run_epochs(args):
 def costs(rows, n_cycles, paper_env_steps):
     """Per-epoch and per-cycle seconds, and the paper's budget in hours at those rates."""
     T, num_envs = am.EPISODE_STEPS["U"], am.Args().num_envs
-    n_batches = am.Args().n_batches * am.Args().n_update_blocks  # updates per cycle (40 in 4 blocks of 10)
+    updates_per_cycle = am.Args().n_batches * am.Args().n_update_blocks  # 40, in 4 blocks of 10
     first = rows[1:] or rows  # the first epoch also builds the environments and fills fresh pages
     rollout = np.mean([float(r["rollout_s"]) for r in first])
     update = np.mean([float(r["update_s"]) for r in first])
@@ -224,9 +224,9 @@ def costs(rows, n_cycles, paper_env_steps):
         "buffer_MiB_at_default_size": buffer.nbytes / 2**20,
         "epoch_s": {"rollout": rollout, "update": update, "eval": eval_s, "total": rollout + update + eval_s},
         "cycle_s": {"rollout": rollout / n_cycles, "update": update / n_cycles},
-        "per_update_ms": 1e3 * update / (n_cycles * n_batches),
+        "per_update_ms": 1e3 * update / (n_cycles * updates_per_cycle),
         "env_steps_per_s_in_rollouts": steps_per_epoch / rollout,
-        "paper_budget": {"env_steps": paper_env_steps, "cycles": cycles, "updates": cycles * n_batches,
+        "paper_budget": {"env_steps": paper_env_steps, "cycles": cycles, "updates": cycles * updates_per_cycle,
                          "default_epochs": default_epochs, "hours": hours,
                          "hours_with_13x_the_updates": (paper_env_steps * (rollout + 13 * update) / steps_per_epoch
                                                          + default_epochs * eval_s) / 3600},
