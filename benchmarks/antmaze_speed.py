@@ -25,6 +25,7 @@ python benchmarks/antmaze_speed.py --budget-s 3600 --png --out benchmarks/out/an
 import csv
 import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -148,6 +149,13 @@ def k_table(args):
     return {"k_table": table, "buffer_memory": memory}
 
 
+def cpu_name():
+    try:
+        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
 def rss_bytes(pid):
     try:
         with open(f"/proc/{pid}/status") as f:
@@ -253,7 +261,13 @@ def draw(rows, path):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    result = {"cpu_threads": 1, "machine_load_1min": os.getloadavg()[0]}
+    started = time.time()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "antmaze_gcqs.py"], cwd=ROOT).returncode != 0
+    result = {"command": "OMP_NUM_THREADS=1 python benchmarks/antmaze_speed.py " + " ".join(sys.argv[1:]),
+              "commit": head, "uncommitted_changes": dirty, "machine": cpu_name(), "cores": os.cpu_count(),
+              "prior_dtype": str(am.resolve_prior_dtype("auto", torch.device("cpu"))).replace("torch.", ""),
+              "cpu_threads": 1, "machine_load_1min": os.getloadavg()[0]}
     if args.k_table:
         result.update(k_table(args))
     else:
@@ -271,6 +285,7 @@ if __name__ == "__main__":
                 writer.writerows(rows)
             if args.png:
                 draw(rows, f"{base}.png")
+    result["wall_s"] = time.time() - started
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:
