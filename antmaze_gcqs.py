@@ -19,8 +19,9 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
 - Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -0.5
   (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
-- gamma 0.99 (BEAG's; the paper's 0.98); a cycle's 40 updates in 4 blocks, so 4 target updates (Table 1: one).
-- Per epoch, as Table 1: 50 cycles of 2 episodes and 40 updates (4 blocks of 10), 10 test episodes, 10 per path cell.
+- gamma 0.99 (BEAG's; the paper's 0.98); 160 updates a cycle in 16 blocks of 10, so 16 target updates (Table 1: 40
+  and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come 2.5-4x sooner.
+- Per epoch, as Table 1: 50 cycles of 2 episodes, 10 test episodes; then 10 episodes per path cell.
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
 import csv
@@ -91,8 +92,8 @@ class Args:
     """episodes collected per cycle, in parallel envs (Table 1: 2 per worker; per worker under torchrun)"""
     n_batches: int = 10
     """gradient updates in one block; the target networks take a Polyak step after each block"""
-    n_update_blocks: int = 4
-    """blocks of `n_batches` updates per cycle: 40 updates, 4 target steps (Table 1: 1 block of 40, docs/antmaze.md)"""
+    n_update_blocks: int = 16
+    """blocks of `n_batches` updates per cycle: 160 updates and 16 target steps (Table 1: 1 block of 40)"""
     batch_size: int = 256
     """minibatch size of one update (Table 1: 256 per worker with 16 workers; its base code: 1024)"""
     buffer_size: int = 1_000_000

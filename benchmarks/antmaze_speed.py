@@ -15,8 +15,9 @@ not a test). Docs: this docstring and antmaze_gcqs.py's.
    budget; its Fig. 7 follows BEAG's benchmark, whose U-maze script runs 100 epochs x 15 cycles of
    600-step episodes plus 200 initial episodes: 1.02M env steps if a cycle collects one episode
    (`--paper-env-steps`),
-   costed at this script's 40 updates per 1000 env steps, and with 13 times Table 1's 40 updates per cycle
-   (gcqs.py's GPU form, 13 update blocks of 40).
+   costed at the run's updates per cycle (the defaults: 160, in 16 blocks of 10, per 1000 env steps), and at
+   gcqs.py's GPU form, 13 blocks of Table 1's 40 updates per cycle (520).
+`--extra-args` adds flags to the training run's defaults, e.g. `"--extra-args=--n-update-blocks 4"`.
 
 python benchmarks/antmaze_speed.py --k-table --out benchmarks/out/antmaze_k_table.json
 python benchmarks/antmaze_speed.py --epochs 2 --n-cycles 5 --png --out benchmarks/out/antmaze_speed_short.json
@@ -26,6 +27,7 @@ import csv
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -68,6 +70,8 @@ class Args:
     """if toggled, draw the success and distance curves to a PNG beside `--out`"""
     out: Optional[str] = None
     """write the figures to this JSON file (and a CSV of the epochs beside it)"""
+    extra_args: str = ""
+    """flags added to antmaze_gcqs.py's defaults in the training run, e.g. `--n-update-blocks 4`"""
 
 
 def timings(fn, reps):
@@ -170,7 +174,7 @@ def run_epochs(args):
     """antmaze_gcqs.py --maze U, one epoch per call (resumed), with its RSS sampled every second."""
     work = Path(tempfile.mkdtemp(prefix="antmaze_speed_"))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    base = ["--maze", "U", "--seed", str(args.seed), "--n-cycles", str(args.n_cycles)]
+    base = ["--maze", "U", "--seed", str(args.seed), "--n-cycles", str(args.n_cycles), *shlex.split(args.extra_args)]
     rss, lines, started = [], [], time.time()
     epoch, ckpt = 0, None
     while True:
@@ -217,13 +221,14 @@ def run_epochs(args):
 def costs(rows, n_cycles, paper_env_steps):
     """Per-epoch and per-cycle seconds, and the paper's budget in hours at those rates."""
     T, num_envs = am.EPISODE_STEPS["U"], am.Args().num_envs
-    updates_per_cycle = am.Args().n_batches * am.Args().n_update_blocks  # 40, in 4 blocks of 10
+    updates_per_cycle = int(rows[0]["updates"]) / n_cycles  # the run's: 160 at the defaults, in 16 blocks of 10
+    gpu_form = 13 * 40  # gcqs.py's GPU form: 13 blocks of Table 1's 40 updates per cycle
     first = rows[1:] or rows  # the first epoch also builds the environments and fills fresh pages
     rollout = np.mean([float(r["rollout_s"]) for r in first])
     update = np.mean([float(r["update_s"]) for r in first])
     eval_s = np.mean([float(r["eval_s"]) + float(r.get("distance_eval_s") or 0) for r in first])  # both evaluations
     steps_per_epoch = n_cycles * num_envs * T
-    per_step = (rollout + update) / steps_per_epoch  # collection and its 40 updates per cycle
+    per_step = (rollout + update) / steps_per_epoch  # collection and its updates
     cycles = paper_env_steps / (num_envs * T)
     default_epochs = paper_env_steps / (50 * num_envs * T)
     hours = (paper_env_steps * per_step + default_epochs * eval_s) / 3600
@@ -236,8 +241,9 @@ def costs(rows, n_cycles, paper_env_steps):
         "env_steps_per_s_in_rollouts": steps_per_epoch / rollout,
         "paper_budget": {"env_steps": paper_env_steps, "cycles": cycles, "updates": cycles * updates_per_cycle,
                          "default_epochs": default_epochs, "hours": hours,
-                         "hours_with_13x_the_updates": (paper_env_steps * (rollout + 13 * update) / steps_per_epoch
-                                                         + default_epochs * eval_s) / 3600},
+                         "hours_at_the_gpu_forms_520_updates_per_cycle":
+                             (paper_env_steps * (rollout + gpu_form / updates_per_cycle * update) / steps_per_epoch
+                              + default_epochs * eval_s) / 3600},
     }
 
 
@@ -264,7 +270,7 @@ if __name__ == "__main__":
     started = time.time()
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "antmaze_gcqs.py"], cwd=ROOT).returncode != 0
-    result = {"command": "OMP_NUM_THREADS=1 python benchmarks/antmaze_speed.py " + " ".join(sys.argv[1:]),
+    result = {"command": "OMP_NUM_THREADS=1 python benchmarks/antmaze_speed.py " + shlex.join(sys.argv[1:]),
               "commit": head, "uncommitted_changes": dirty, "machine": cpu_name(), "cores": os.cpu_count(),
               "prior_dtype": str(am.resolve_prior_dtype("auto", torch.device("cpu"))).replace("torch.", ""),
               "cpu_threads": 1, "machine_load_1min": os.getloadavg()[0]}
