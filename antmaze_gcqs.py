@@ -20,7 +20,7 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -0.5
   (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
 - gamma 0.99 (BEAG's; the paper's 0.98); 160 updates a cycle in 16 blocks of 10, so 16 target updates (Table 1: 40
-  and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come 2.5-4x sooner.
+  and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come 2.7-5x sooner.
 - Per epoch, as Table 1: 50 cycles of 2 episodes, 10 test episodes; then 10 episodes per path cell.
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """

@@ -110,3 +110,29 @@ def test_diagnose_approach_states_and_components_along_gripper_to_object():
     assert out["approach"]["n"] == 2 and out["approach"]["sum"] == pytest.approx(0.25)
     assert out["approach"]["positive_share"] == 0.5 and out["approach"]["median"] == pytest.approx(0.125)
     assert out["approach_object_static_in_episode"]["mean"] == pytest.approx(-0.25)
+
+
+def load_antmaze_speed():
+    spec = importlib.util.spec_from_file_location("antmaze_speed", ROOT / "benchmarks" / "antmaze_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("updates_per_cycle", [40, 160])
+def test_antmaze_speed_costs_the_runs_own_updates_per_cycle(updates_per_cycle):
+    """The update cost and the GPU-form hours come from the run's updates (progress.csv), not the defaults."""
+    speed = load_antmaze_speed()
+    n_cycles, rollout, update, evals = 50, 70.0, 500.0, 6.0 + 36.0
+    rows = [{"updates": str(updates_per_cycle * n_cycles * epoch), "rollout_s": str(rollout), "update_s": str(update),
+             "eval_s": "6.0", "distance_eval_s": "36.0"} for epoch in (1, 2, 3)]
+    figures = speed.costs(rows, n_cycles, 1.02e6)
+    steps_per_epoch, epochs = n_cycles * 2 * 500, 1.02e6 / 50_000
+    assert figures["per_update_ms"] == pytest.approx(1e3 * update / (n_cycles * updates_per_cycle))
+    budget = figures["paper_budget"]
+    assert budget["updates"] == pytest.approx(1020 * updates_per_cycle)
+    assert budget["hours"] == pytest.approx((1.02e6 * (rollout + update) / steps_per_epoch + epochs * evals) / 3600)
+    gpu = (1.02e6 * (rollout + 520 / updates_per_cycle * update) / steps_per_epoch + epochs * evals) / 3600
+    assert budget["hours_at_the_gpu_forms_520_updates_per_cycle"] == pytest.approx(gpu)
+    if updates_per_cycle == 40:  # Table 1's 40 a cycle: the GPU form is 13 times its updates
+        assert gpu == pytest.approx((1.02e6 * (rollout + 13 * update) / steps_per_epoch + epochs * evals) / 3600)
