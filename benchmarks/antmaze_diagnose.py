@@ -21,7 +21,15 @@ group), overall and by the goal's distance from ag[t] (bins `--edges`):
   by much; and the Q of a goal never reached that the number of target updates allows (`target_lag_q`).
 A critic whose Q barely moves with the action gives the actor nothing to climb, whatever the BC term or the KL do.
 
-python benchmarks/antmaze_diagnose.py runs/AntMaze_U__antmaze_gcqs__1__.../checkpoint.pt --out diag.json
+For an antmaze_gcqs.py run, `--path-cells` adds a table along the maze's test path (the start cell, then the cells
+of `corridor_path`): for each ordered pair of path cells (i < j), states stored in cell i against goals stored in
+cell j (`--path-states` draws of each, paired at random):
+- the data: how many stored episodes visit cell j after cell i, and in how few steps (fewest, median);
+- the policy there: |tanh(mu)|, Q at tanh(mu), the steps that Q stands for (Q = -(1 - gamma^n) / (1 - gamma)
+  solved for n; none where Q is at or below the floor -1 / (1 - gamma)), the share of random actions it beats.
+Where the data goes from i to j in n steps but Q says much more, the value has not carried back along the path.
+
+python benchmarks/antmaze_diagnose.py runs/AntMaze_U__antmaze_gcqs__1__.../checkpoint.pt --path-cells --out diag.json
 """
 import json
 import os
@@ -59,6 +67,10 @@ class Args:
     0.05, 0.1, 0.2, 0.3 for FetchPush)"""
     noise_draws: int = 32
     """antithetic pairs of draws of u per state over which the subgoal step's gradients are averaged"""
+    path_cells: bool = False
+    """antmaze_gcqs.py runs: add the table between the cells of the test path (states in one, goals in a later one)"""
+    path_states: int = 256
+    """states (and goals) drawn per pair of path cells"""
     seed: int = 0
     """seed of the minibatch draw, the random actions and the sampled u"""
     out: Optional[str] = None
@@ -179,6 +191,77 @@ def prior_actions(mu, prior_mu, prior_log_std, row_sample, row_log_weight):
     return {name: torch.where(none, float("nan"), value) for name, value in out.items()}
 
 
+def cells_of(xy, walls, cell_size):
+    """(row, column) of each point (..., 2) in gymnasium-robotics' maze frame (centred on the map, x along the
+    columns, y up against the rows), as its `Maze.cell_xy_to_rowcol` does for one point -> (..., 2) int."""
+    n_rows, n_cols = len(walls), len(walls[0])
+    row = np.floor((n_rows * cell_size / 2 - xy[..., 1]) / cell_size)
+    col = np.floor((xy[..., 0] + n_cols * cell_size / 2) / cell_size)
+    return np.stack([row, col], -1).astype(int)
+
+
+def path_index(ag, walls, path, cell_size):
+    """Index along the path (0: the start cell, k: path[k - 1]) of each achieved goal (..., 2); -1 off the path."""
+    cells = cells_of(ag, walls, cell_size)
+    index = np.full(ag.shape[:-1], -1)
+    for k, (row, col) in enumerate(path):
+        index[(cells[..., 0] == row) & (cells[..., 1] == col)] = k
+    return index
+
+
+def trips(index, i, j):
+    """Per episode, the steps from its first visit of path cell i to its next visit of cell j; -1 if it makes no
+    such trip. index (E, T+1) from `path_index`."""
+    E, T1 = index.shape
+    steps = np.arange(T1)
+    first_i = np.where(index == i, steps, T1).min(1)  # T1: never in cell i
+    later_j = np.where((index == j) & (steps[None] > first_i[:, None]), steps, T1).min(1)
+    return np.where(later_j < T1, later_j - first_i, -1)
+
+
+def steps_of_q(q, gamma):
+    """n with -(1 - gamma^n) / (1 - gamma) = q: the steps to the goal that a value stands for (NaN at or below the
+    floor -1 / (1 - gamma), where no finite n gives it; 0 at q >= 0)."""
+    inside = 1.0 + (1.0 - gamma) * np.minimum(q, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(inside > 0, np.log(np.maximum(inside, 1e-300)) / np.log(gamma), np.nan)
+
+
+def path_cell_table(data, maze, actor, critic, obs_norm, goal_norm, gamma, n_states, n_actions, generator, rng):
+    """The table of `--path-cells`: a row for each pair i < j of the test path's cells (see the docstring above)."""
+    walls, start = am.maze_cells(maze)[:2]
+    path = [start, *am.corridor_path(maze)]
+    index = path_index(data["ag"], walls, path, am.CELL_SIZE)  # (E, T+1)
+    share_on_path = float((index >= 0).mean())
+    rows = []
+    for i in range(len(path)):
+        states = np.argwhere(index[:, :-1] == i)  # (ep, t) with a next step stored
+        for j in range(i + 1, len(path)):
+            goals = np.argwhere(index == j)
+            steps = trips(index, i, j)
+            row = {"from": i, "to": j, "from_cell": list(path[i]), "to_cell": list(path[j]),
+                   "episodes_going": int((steps >= 0).sum()), "fewest_steps": int(steps[steps >= 0].min())
+                   if (steps >= 0).any() else None, "median_steps": float(np.median(steps[steps >= 0]))
+                   if (steps >= 0).any() else None, "n": 0}
+            if len(states) and len(goals):
+                s = states[rng.integers(len(states), size=n_states)]
+                g = goals[rng.integers(len(goals), size=n_states)]
+                x = torch.cat([torch.as_tensor(obs_norm.normalize(data["obs"][s[:, 0], s[:, 1]])),
+                               torch.as_tensor(goal_norm.normalize(data["ag"][g[:, 0], g[:, 1]]))], -1)
+                with torch.no_grad():
+                    mu, _ = actor(x)
+                values = action_sensitivity(critic, x, torch.tanh(mu), n_actions, generator)
+                q = values["q_policy"].numpy()
+                n = steps_of_q(q, gamma)
+                row.update({"n": n_states, "abs_action": float(torch.tanh(mu).abs().mean()),
+                            "q_policy": float(q.mean()), "steps_q_stands_for": float(np.nanmedian(n))
+                            if np.isfinite(n).any() else None, "share_at_floor": float(np.isnan(n).mean()),
+                            "policy_beats_random": float(values["policy_beats_random"].mean()),
+                            "q_random_std": float(values["q_random_std"].mean())})
+            rows.append(row)
+    return {"path": [list(cell) for cell in path], "share_of_stored_steps_on_path": share_on_path, "rows": rows}
+
+
 def load(path):
     if not os.path.isfile(path):
         sys.exit(f"error: {path!r} is not a file (a checkpoint.pt of antmaze_gcqs.py or gcqs.py)")
@@ -256,6 +339,9 @@ def diagnose(ckpt, args):
         mask = torch.ones(args.batch_size, dtype=torch.bool) if mask is None else mask
         report[name] = {"all": summary(values, mask),
                         "by_distance": by_distance({k: v[mask] for k, v in values.items()}, distance[mask], edges)}
+    if args.path_cells:
+        report["path_cells"] = path_cell_table(data, run_args["maze"], actor, critic, obs_norm, goal_norm,
+                                               run_args["gamma"], args.path_states, args.n_actions, generator, rng)
     return report
 
 
@@ -281,6 +367,21 @@ def print_report(report):
         print(f"stored steps on the ant's back {flip['share_of_steps']:.2f} (by tenth of the buffer: "
               f"{' '.join(f'{v:.2f}' for v in flip['share_of_steps_by_tenth'])}); episodes ending on its back "
               f"{flip['episodes_ending_on_back']:.2f}")
+    if "path_cells" in report:
+        table = report["path_cells"]
+        print(f"path cells {' '.join(map(str, map(tuple, table['path'])))} (index 0: the start); stored steps on the "
+              f"path {table['share_of_stored_steps_on_path']:.2f}")
+        print("| from | to | episodes going | fewest / median steps | \\|tanh(mu)\\| | Q at tanh(mu) | "
+              "steps Q stands for (median) | share at the floor | policy beats random |")
+        for row in table["rows"]:
+            data_steps = "-" if row["fewest_steps"] is None else f"{row['fewest_steps']} / {row['median_steps']:.0f}"
+            if row["n"] == 0:
+                print(f"| {row['from']} | {row['to']} | {row['episodes_going']} | {data_steps} | no states or goals |")
+                continue
+            q_steps = "-" if row["steps_q_stands_for"] is None else f"{row['steps_q_stands_for']:.0f}"
+            print(f"| {row['from']} | {row['to']} | {row['episodes_going']} | {data_steps} | "
+                  f"{row['abs_action']:.3f} | {row['q_policy']:.2f} | {q_steps} | {row['share_at_floor']:.2f} | "
+                  f"{row['policy_beats_random']:.2f} |")
     g = report["desired_goal"]["all"]
     if "kl" not in g:
         return
@@ -293,11 +394,15 @@ def print_report(report):
 
 
 def main(args):
-    if args.batch_size < 2 or args.n_actions < 2 or args.noise_draws < 1:
-        sys.exit("error: --batch-size and --n-actions must be >= 2, --noise-draws >= 1")
+    if args.batch_size < 2 or args.n_actions < 2 or args.noise_draws < 1 or args.path_states < 1:
+        sys.exit("error: --batch-size and --n-actions must be >= 2, --noise-draws and --path-states >= 1")
     if args.edges is not None and (any(e <= 0 for e in args.edges) or list(args.edges) != sorted(set(args.edges))):
         sys.exit(f"error: --edges {args.edges}: give increasing positive distances, e.g. --edges 0.45 1 2 4 8")
-    report = diagnose(load(args.checkpoint), args)
+    ckpt = load(args.checkpoint)
+    if args.path_cells and ckpt["script"] != "antmaze_gcqs":
+        sys.exit(f"error: --path-cells reads a maze's path: {args.checkpoint!r} is a {ckpt['script']}.py checkpoint, "
+                 "not one of antmaze_gcqs.py")
+    report = diagnose(ckpt, args)
     report["command"] = "python " + " ".join(sys.argv)
     report["torch_threads"] = torch.get_num_threads()
     print_report(report)

@@ -968,11 +968,54 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     stored = d.upside_down(d.load(args.checkpoint)["buffer"]["data"]["obs"][:4].numpy())
     assert report["upside_down"]["share_of_steps"] == pytest.approx(float(stored.mean()))
     assert len(report["upside_down"]["share_of_steps_by_tenth"]) == 4  # 4 episodes stored: 4 non-empty parts
+    # the table along the test path: every pair of its 7 cells once, the data's trips as `trips` counts them
+    args.path_cells, args.path_states = True, 16
+    ckpt = d.load(args.checkpoint)
+    table = d.diagnose(ckpt, args)["path_cells"]
+    assert [(row["from"], row["to"]) for row in table["rows"]] == [(i, j) for i in range(7) for j in range(i + 1, 7)]
+    stored_ag = ckpt["buffer"]["data"]["ag"][: ckpt["buffer"]["size"]].numpy()
+    index = d.path_index(stored_ag, am.maze_cells("U")[0], [(1, 1), *am.corridor_path("U")], am.CELL_SIZE)
+    assert table["share_of_stored_steps_on_path"] == pytest.approx(float((index >= 0).mean()))
+    for row in table["rows"]:
+        assert row["episodes_going"] == int((d.trips(index, row["from"], row["to"]) >= 0).sum())
+        if row["n"]:
+            assert -1 / (1 - 0.99) <= row["q_policy"] <= 0.0 and 0.0 <= row["policy_beats_random"] <= 1.0
+    assert any(row["n"] for row in table["rows"])
+    torch.save({"script": "gcqs", "buffer": {}}, tmp_path / "fetch.pt")
+    with pytest.raises(SystemExit, match="--path-cells reads a maze's path"):
+        d.main(d.Args(str(tmp_path / "fetch.pt"), path_cells=True))
     (tmp_path / "cut.pt").write_bytes((run_dir / "checkpoint.pt").read_bytes()[:5000])
     for bad, needle in (("nothing.pt", "is not a file"), (str(run_dir / "best_model.pt"), "with its replay buffer"),
                         (str(tmp_path / "cut.pt"), "not a readable checkpoint")):
         with pytest.raises(SystemExit, match=needle):
             d.load(bad)
+
+
+def test_diagnose_path_cells_against_gymnasiums_maze_and_by_hand():
+    """--path-cells: the cell of a point as gymnasium-robotics' Maze finds it, trips between path cells counted by
+    hand, and the steps a value stands for, the inverse of -(1 - gamma^n) / (1 - gamma)."""
+    d, rng = load("benchmarks/antmaze_diagnose"), np.random.default_rng(0)
+    env = am.make_env("U", 20, False)()
+    maze = env.unwrapped.maze
+    walls = am.maze_cells("U")[0]
+    xy = rng.uniform(-10, 10, size=(200, 2))
+    expected = np.array([maze.cell_xy_to_rowcol(p) for p in xy])
+    env.close()
+    np.testing.assert_array_equal(d.cells_of(xy, walls, am.CELL_SIZE), expected)
+    path = [(1, 1), *am.corridor_path("U")]
+    assert path == [(1, 1), (1, 2), (1, 3), (2, 3), (3, 3), (3, 2), (3, 1)]
+    centres = np.array([maze.cell_rowcol_to_xy(np.array(cell)) for cell in path])
+    assert d.path_index(centres, walls, path, am.CELL_SIZE).tolist() == list(range(7))
+    assert d.path_index(np.array([[0.0, 0.0]]), walls, path, am.CELL_SIZE).tolist() == [-1]  # (2, 2) is a wall
+    index = np.array([[0, 0, 1, 2, 1, 3], [2, 2, 2, 1, 1, 1], [-1, 0, -1, 0, 0, 0]])
+    assert d.trips(index, 0, 3).tolist() == [5, -1, -1]
+    assert d.trips(index, 1, 2).tolist() == [1, -1, -1]
+    assert d.trips(index, 2, 1).tolist() == [1, 3, -1]
+    for gamma in (0.98, 0.99):
+        for n in (1, 10, 200):
+            assert d.steps_of_q(np.array(-(1 - gamma ** n) / (1 - gamma)), gamma) == pytest.approx(n)
+        assert np.isnan(d.steps_of_q(np.array([-1 / (1 - gamma), -120.0]), gamma)).all()
+    assert d.steps_of_q(np.array([0.0, 0.3]), 0.99).tolist() == [0.0, 0.0]
 
 
 def test_open_loop_noises_have_their_spectrum_and_scale():
