@@ -19,8 +19,10 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
 - Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -0.5
   (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
-- gamma 0.99 (BEAG's; the paper's 0.98); 160 updates a cycle in 16 blocks of 10, so 16 target updates (Table 1: 40
-  and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come 2.7-5x sooner.
+- gamma 0.995 (the paper's 0.98, BEAG's 0.99: at 0.99 the U maze's test goal, 300-500 steps away, is worth within 5
+  of the floor -100, and no run passed the corner); 160 updates a cycle in 16 blocks of 10, so 16 target updates
+  (Table 1: 40 and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come
+  2.7-5x sooner.
 - Per epoch, as Table 1: 50 cycles of 2 episodes, 10 test episodes; then 10 episodes per path cell.
 Everything else is gcqs.py's (its docstring lists how that differs from the paper and its public code).
 """
@@ -98,8 +100,8 @@ class Args:
     """minibatch size of one update (Table 1: 256 per worker with 16 workers; its base code: 1024)"""
     buffer_size: int = 1_000_000
     """replay buffer size in transitions (Table 1), stored as whole episodes: 160 MiB at any T (docs/speed.md)"""
-    gamma: float = 0.99
-    """discount factor (BEAG's; the paper's 0.98 leaves far goals within the critic's error: docs/antmaze.md)"""
+    gamma: float = 0.995
+    """discount factor (the paper's 0.98 and BEAG's 0.99 leave far goals within the critic's error: docs/antmaze.md)"""
     polyak: float = 0.95
     """target <- polyak * target + (1 - polyak) * online, after each block of updates"""
     actor_lr: float = 1e-3

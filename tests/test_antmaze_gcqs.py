@@ -955,12 +955,12 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     args = d.Args(str(run_dir / "checkpoint.pt"), batch_size=64, n_actions=4, noise_draws=2)
     report = d.diagnose(d.load(args.checkpoint), args)
     assert report["target_updates"] == 2 and report["T"] == 20  # 2 cycles x 1 block of 4 updates
-    assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.99))  # gamma 0.99
+    assert report["q_unreached_at_target_lag"] == pytest.approx(d.target_lag_q(2, 0.95, 0.995))  # gamma 0.995
     assert report["edges"] == [0.45, 1.0, 2.0, 4.0, 8.0]  # the reward radius (default 0.45), then the AntMaze bins
     for name in ("relabelled_goal", "desired_goal", "random_goal"):
         part = report[name]
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
-        assert -1.0 / (1 - 0.99) <= part["all"]["realised_return"] <= 0.0
+        assert -1.0 / (1 - 0.995) <= part["all"]["realised_return"] <= 0.0
     # the run's random goals (half of each minibatch) are a group of their own, apart from the future goals
     assert 16 <= report["random_goal"]["all"]["n"] <= 48
     assert report["relabelled_goal"]["all"]["n"] + report["random_goal"]["all"]["n"] <= 64
@@ -979,7 +979,7 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     for row in table["rows"]:
         assert row["episodes_going"] == int((d.trips(index, row["from"], row["to"]) >= 0).sum())
         if row["n"]:
-            assert -1 / (1 - 0.99) <= row["q_policy"] <= 0.0 and 0.0 <= row["policy_beats_random"] <= 1.0
+            assert -1 / (1 - 0.995) <= row["q_policy"] <= 0.0 and 0.0 <= row["policy_beats_random"] <= 1.0
     assert any(row["n"] for row in table["rows"])
     torch.save({"script": "gcqs", "buffer": {}}, tmp_path / "fetch.pt")
     with pytest.raises(SystemExit, match="--path-cells reads a maze's path"):
