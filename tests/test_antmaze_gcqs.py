@@ -960,7 +960,8 @@ def test_diagnose_reads_a_run_and_refuses_bad_input(tmp_path, monkeypatch):
     for name in ("relabelled_goal", "desired_goal", "random_goal"):
         part = report[name]
         assert sum(b["n"] for b in part["by_distance"].values()) == part["all"]["n"] > 0
-        assert -1.0 / (1 - 0.995) <= part["all"]["realised_return"] <= 0.0
+        # -1 a step at most 20 steps from any t: no lower than -(1 - gamma^20) / (1 - gamma) = -19.06
+        assert -(1 - 0.995 ** 20) / (1 - 0.995) - 1e-9 <= part["all"]["realised_return"] <= 0.0
     # the run's random goals (half of each minibatch) are a group of their own, apart from the future goals
     assert 16 <= report["random_goal"]["all"]["n"] <= 48
     assert report["relabelled_goal"]["all"]["n"] + report["random_goal"]["all"]["n"] <= 64
