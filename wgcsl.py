@@ -861,12 +861,20 @@ def load_checkpoint(path, flag):
 
 
 def save_atomic(obj, path):
-    """Write to a temporary file in the same folder, then rename: a kill never leaves half a file."""
-    with open(f"{path}.tmp", "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(f"{path}.tmp", path)
+    """Write to a temporary file in the same folder, then rename: a kill never leaves half a file. A Ctrl-C
+    during the write is held until the file is in place, then stops the run as usual."""
+    held = []
+    on_ctrl_c = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        with open(f"{path}.tmp", "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(f"{path}.tmp", path)
+    finally:
+        signal.signal(signal.SIGINT, on_ctrl_c)
+    if held:
+        signal.raise_signal(signal.SIGINT)
 
 
 def write_progress(path, rows):

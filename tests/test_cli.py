@@ -148,6 +148,41 @@ def test_save_is_atomic_under_a_crash(tmp_path, monkeypatch):
     assert torch.load(path, weights_only=True)["epoch"] == 1
 
 
+class CtrlCWhilePickled:
+    """Sends this process a SIGINT while torch.save is part-way through writing it."""
+
+    def __reduce__(self):
+        import os
+        import signal
+        os.kill(os.getpid(), signal.SIGINT)
+        return int, (5,)
+
+
+@pytest.mark.parametrize("script", [*RL_SCRIPTS, "antmaze_gcqs"])
+def test_ctrl_c_during_a_save_waits_for_the_file(script, tmp_path):
+    """A Ctrl-C that lands inside torch.save stops the run only once the new file is in place, with the
+    run's own handler (exit 130); never torch's 'unexpected pos' error from a zip cut short."""
+    import signal
+    m = load(script)
+    path = tmp_path / "checkpoint.pt"
+    m.save_atomic({"script": script, "epoch": 1}, path)
+
+    def stop(signum, frame):
+        raise SystemExit(130)
+
+    previous = signal.signal(signal.SIGINT, stop)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            m.save_atomic({"script": script, "epoch": 2, "w": torch.arange(1000.0), "x": CtrlCWhilePickled()}, path)
+        assert stopped.value.code == 130
+        assert signal.getsignal(signal.SIGINT) is stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    ckpt = torch.load(path, weights_only=False)
+    assert ckpt["epoch"] == 2 and ckpt["x"] == 5 and float(ckpt["w"].sum()) == 499500.0
+    assert not (tmp_path / "checkpoint.pt.tmp").exists()
+
+
 def test_non_finite_loss_stops_with_message(tmp_path):
     proc = run_in_process("gcqs", [*TINY, "--n-epochs", "1", "--critic-lr", "1e30", "--n-batches", "20"], tmp_path)
     assert_clean_error(proc, "non-finite", "epoch 1")
