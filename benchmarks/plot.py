@@ -24,11 +24,19 @@ the algorithm scripts write), and writes to `--out`:
 - `subgoals_mechanism.md` (with `subgoals.md`): per epoch, success, |action|, policy log-std and KL
   at the desired goal and the prior's log-std before its floor, of the old default reading (all) and
   of `--default-reading`, seeds 2 and 4.
+- with `--tasks`, only `tasks.png` and `tasks.md`: the paper's Fig. 5 on the tasks of
+  `benchmarks/fetchpush_runs.py` (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach,
+  HandManipulateBlockRotateZ), a panel per task with gcqs and ddpg_her, each seed and the seed mean, and
+  the zero-action level (`{task}/zero_action.json`, benchmarks/zero_action.py); the table gives per seed
+  and seed mean the episodes to 0.3 / 0.45 / 0.6 / 0.9 (and to 0.5 on BlockRotateZ, the paper's D.5), the
+  final and best success, the wall time and its split (rollout, update, evaluation), a verdict per task,
+  and names each seed that never leaves the zero-action level.
 The histograms come from each run's TensorBoard events. Missing or partial runs are named (on
 stdout and in the table) and the rest is still drawn: a script's curves and table row use its
 complete runs, or, where it has none, its partial ones up to their common length.
 
 python benchmarks/plot.py --results benchmarks/results/fetchpush --out benchmarks/figures
+python benchmarks/plot.py --tasks --out benchmarks/figures   # add --default-reading F2 once decided
 """
 import csv
 import glob
@@ -46,10 +54,15 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("fetchpush_runs", ROOT / "benchmarks" / "fetchpush_runs.py")
+_runs = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_runs)
+TASKS, TASK_FOLDER = _runs.TASKS, _runs.task_name  # the paper's tasks and their results folders
 COLORS = {"gcqs": "tab:red", "ddpg_her": "tab:blue", "wgcsl": "tab:green"}
 T = 50  # FetchPush episode length
 
@@ -83,6 +96,12 @@ class Args:
     default_reading: str = "all"
     """the reading pooled over seeds 1-5 against ddpg_her in subgoals.md ("default vs DDPG+HER") and
     shown per epoch beside all in subgoals_mechanism.md"""
+    tasks: bool = False
+    """draw only tasks.png and tasks.md instead: the paper's Fig. 5, a panel per task of
+    benchmarks/fetchpush_runs.py (gcqs and ddpg_her, each seed and the seed mean, the zero-action level),
+    from `{tasks_results}/{task}/blocks1/`; FetchPush's gcqs runs are `--default-reading`'s"""
+    tasks_results: str = "benchmarks/results"
+    """the folder of the tasks' results folders (fetchreach/, fetchpush/, ...), for `--tasks`"""
 
 
 def read_rows(path):
@@ -928,10 +947,212 @@ def plot_subgoal_readings(runs, ablations, zero, out, default_reading="all"):
             "text": text, "mechanism": mechanism}
 
 
+# --- The paper's Fig. 5: a panel per task, gcqs against ddpg_her (`--tasks`) ---
+TASK_SCRIPTS = ("gcqs", "ddpg_her")
+TASK_THRESHOLDS = (0.3, 0.45, 0.6, 0.9)
+D5_TASK, D5_THRESHOLD = "HandManipulateBlockRotateZ-v1", 0.5  # the paper's D.5 reading on this task
+ZERO_MARGIN = 0.05  # a seed whose best test success is within this of its zero-action level has not left it
+
+
+def task_runs(results_root, env_id, ablations=None, default_reading="all"):
+    """{script: {seed: run}} of one task's one-block runs, `{results_root}/{task}/blocks1/{script}_seed*/`.
+    On FetchPush-v4 the gcqs runs are those of `default_reading` (READINGS; an ablation tag reads
+    `ablations`), so that the panel shows gcqs at the default the KL-floor runs settled."""
+    task = TASK_FOLDER(env_id)
+    runs = load_results(Path(results_root) / task)
+    found = {script: {seed: run for (protocol, name, seed), run in runs.items()
+                      if protocol == SUBGOAL_PROTOCOL and name == script and run["rows"]}
+             for script in TASK_SCRIPTS}
+    if env_id == "FetchPush-v4" and default_reading != "all":
+        where, names, _ = READINGS[default_reading]
+        source = runs if where == "results" else (load_results(ablations) if ablations else {})
+        found["gcqs"] = {seed: run for (protocol, name, seed), run in source.items()
+                         if protocol == SUBGOAL_PROTOCOL and name in names and run["rows"]}
+    return found
+
+
+def run_times(run):
+    """(wall seconds, {rollout, update, eval: share of the summed per-epoch times}) of a run."""
+    rows = run["rows"]
+    wall = manifest_of(run).get("wall_s") or rows[-1].get("wall_s")
+    parts = {part: sum(row.get(f"{part}_s", 0.0) for row in rows) for part in ("rollout", "update", "eval")}
+    total = sum(parts.values())
+    return wall, ({part: value / total for part, value in parts.items()} if total else {})
+
+
+def task_summary(env_id, seed_runs, zero):
+    """Per seed and seed mean: episodes to TASK_THRESHOLDS (and D5_THRESHOLD), final and best success,
+    wall time and its split, the flags it ran with; and the seeds that never left the zero-action level.
+    The seed mean is over the seeds with the most epochs (the others are named partial)."""
+    n_full = max((len(run["rows"]) for run in seed_runs.values()), default=0)
+    thresholds = TASK_THRESHOLDS + ((D5_THRESHOLD,) if env_id == D5_TASK else ())
+    seeds = {}
+    for seed, run in sorted(seed_runs.items()):
+        success = np.array([[row["success_rate"] for row in run["rows"]]])
+        episodes = np.array([row["episodes"] for row in run["rows"]])
+        wall, split = run_times(run)
+        level = zero.get(seed)
+        seeds[seed] = {"epochs": len(episodes), "reached": {t: episodes_to(success, episodes, t) for t in thresholds},
+                       "final": float(success[0, -1]), "best": float(success.max()), "wall": wall, "split": split,
+                       "flags": manifest_of(run).get("extra_args") or "", "setup": run_setup("-", manifest_of(run)),
+                       "zero": None if level is None else float(max(level)),
+                       "stuck": level is not None and success.max() <= max(level) + ZERO_MARGIN}
+    mean_seeds = [s for s, v in seeds.items() if v["epochs"] == n_full]
+    summary = {"seeds": seeds, "mean_seeds": mean_seeds, "partial": [s for s in seeds if s not in mean_seeds],
+               "epochs": n_full, "curve": None, "reached": {}, "final": None, "best": None}
+    if mean_seeds:
+        success, episodes = success_matrix([seed_runs[s] for s in mean_seeds])
+        mean = success.mean(0)
+        summary.update(curve=(episodes, mean), final=float(mean[-1]), best=float(mean.max()),
+                       reached={t: episodes_to(success, episodes, t) for t in thresholds})
+    return summary
+
+
+def task_verdict(gcqs, ddpg):
+    """One line: gcqs ahead of, level with or behind ddpg_her, by the seed-mean episodes to the highest of
+    TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead)."""
+    if gcqs["curve"] is None or ddpg["curve"] is None:
+        return "no verdict yet: " + " and ".join(f"{name} has no runs" for name, s in
+                                                 (("gcqs", gcqs), ("ddpg_her", ddpg)) if s["curve"] is None)
+    for thr in sorted(TASK_THRESHOLDS, reverse=True):
+        a, b = gcqs["reached"].get(thr), ddpg["reached"].get(thr)
+        if a is None and b is None:
+            continue
+        if a is not None and b is not None:
+            if a == b:
+                return f"level: both seed means reach {thr} at {a} episodes"
+            word = "ahead of" if a < b else "behind"
+            return (f"GCQS {word} DDPG+HER by {abs(b - a)} episodes to {thr} ({a} against {b}; "
+                    f"DDPG+HER/GCQS {b / a:.2f}x)")
+        if a is not None:
+            return (f"GCQS ahead: its seed mean reaches {thr} at {a} episodes, DDPG+HER's not in "
+                    f"{int(ddpg['curve'][0][-1])}")
+        return (f"GCQS behind: DDPG+HER's seed mean reaches {thr} at {b} episodes, GCQS's not in "
+                f"{int(gcqs['curve'][0][-1])}")
+    return (f"neither seed mean reaches {min(TASK_THRESHOLDS)} (finals GCQS {gcqs['final']:.2f}, "
+            f"DDPG+HER {ddpg['final']:.2f})")
+
+
+def _episodes(value):
+    return "-" if value is None else f"{value / 1000:g}k"
+
+
+def task_table(env_id, summaries):
+    """The markdown of one task: a row per script and seed and per seed mean, the verdict, the D.5
+    reading where it applies, and the seeds that never left the zero-action level."""
+    thresholds = TASK_THRESHOLDS + ((D5_THRESHOLD,) if env_id == D5_TASK else ())
+    head = ("| script | seed | epochs | " + " | ".join(f"to {t}" for t in thresholds)
+            + " | final | best | wall h | rollout / update / eval | flags | prior dtype / CPU |")
+    lines = [f"## {env_id}", "", head, "|" + "---|" * (len(thresholds) + 9)]
+    for script in TASK_SCRIPTS:
+        summary = summaries[script]
+        if not summary["seeds"]:
+            lines.append(f"| {script} | no runs yet |" + " |" * (len(thresholds) + 7))
+            continue
+        for seed, v in summary["seeds"].items():
+            split = " / ".join(f"{100 * v['split'][p]:.0f}%" for p in ("rollout", "update", "eval")) \
+                if v["split"] else "-"
+            wall = "-" if v["wall"] is None else f"{v['wall'] / 3600:.2f}"
+            dtype, cpu = v["setup"]
+            lines.append(f"| {script} | {seed}{' (partial)' if seed in summary['partial'] else ''} | {v['epochs']} | "
+                         + " | ".join(_episodes(v["reached"][t]) for t in thresholds)
+                         + f" | {v['final']:.2f} | {v['best']:.2f} | {wall} | {split} | {v['flags'] or '-'} | "
+                         f"{dtype if script == 'gcqs' else '-'} / {short_cpu(cpu)} |")
+        if summary["curve"] is not None:
+            walls = [summary["seeds"][s]["wall"] for s in summary["mean_seeds"] if summary["seeds"][s]["wall"]]
+            lines.append(f"| {script} | mean of {', '.join(map(str, summary['mean_seeds']))} | {summary['epochs']} | "
+                         + " | ".join(_episodes(summary["reached"][t]) for t in thresholds)
+                         + f" | {summary['final']:.2f} | {summary['best']:.2f} | "
+                         + (f"{np.mean(walls) / 3600:.2f}" if walls else "-") + " | | | |")
+    lines += ["", f"Verdict: {task_verdict(summaries['gcqs'], summaries['ddpg_her'])}."]
+    if env_id == D5_TASK:
+        cells = [f"{script} {_episodes(summaries[script]['reached'].get(D5_THRESHOLD))}"
+                 + (" (seeds " + ", ".join(_episodes(v["reached"][D5_THRESHOLD])
+                                           for v in summaries[script]["seeds"].values()) + ")"
+                    if summaries[script]["seeds"] else "")
+                 for script in TASK_SCRIPTS]
+        lines.append(f"D.5 (episodes to {D5_THRESHOLD} test success, seed mean; the paper: GCQS the fewest): "
+                     + "; ".join(cells) + ".")
+    for script in TASK_SCRIPTS:
+        for seed, v in summaries[script]["seeds"].items():
+            if v["stuck"]:
+                lines.append(f"- {script} seed {seed} never leaves the zero-action level: best {v['best']:.2f} "
+                             f"against zero actions' {v['zero']:.2f} (+{ZERO_MARGIN}) in {v['epochs']} epochs.")
+    return "\n".join(lines) + "\n"
+
+
+def plot_tasks(results_root, out, ablations=None, default_reading="all"):
+    """tasks.png (a panel per task of TASK_FOLDER's tasks: success against episodes, each seed and the seed
+    mean of both scripts, the zero-action level) and tasks.md (task_table per task). Returns
+    {env_id: {script: summary}} and the markdown."""
+    summaries, texts = {}, []
+    names = list(TASKS)
+    cols = 3
+    fig, axes = plt.subplots(-(-len(names) // cols), cols, figsize=(5.2 * cols, 4.2 * -(-len(names) // cols)),
+                             squeeze=False)
+    for ax, env_id in zip(axes.flat, names):
+        found = task_runs(results_root, env_id, ablations, default_reading)
+        path = Path(results_root) / TASK_FOLDER(env_id) / "zero_action.json"
+        zero = {int(k): v for k, v in json.loads(path.read_text()).items()} if path.exists() else {}
+        summaries[env_id] = {script: task_summary(env_id, found[script], zero) for script in TASK_SCRIPTS}
+        texts.append(task_table(env_id, summaries[env_id]))
+        handles, seeds_drawn = [], set()
+        for script in TASK_SCRIPTS:
+            summary = summaries[env_id][script]
+            for seed in summary["seeds"]:
+                marker, ls, _ = SEED_STYLES[(seed - 1) % len(SEED_STYLES)]
+                rows = found[script][seed]["rows"]
+                ax.plot([r["episodes"] for r in rows], [r["success_rate"] for r in rows], color=COLORS[script],
+                        marker=marker, ls=ls, ms=3, lw=0.9, alpha=0.55)
+                seeds_drawn.add(seed)
+            if summary["curve"] is not None:
+                episodes, mean = summary["curve"]
+                ax.plot(episodes, mean, color=COLORS[script], lw=2.8)
+                handles.append(Line2D([], [], color=COLORS[script], lw=2.8,
+                                      label=f"{script}, mean of {len(summary['mean_seeds'])} seed(s)"))
+        if zero:
+            n = min(len(v) for v in zero.values())
+            level = np.mean([v[:n] for v in zero.values()], axis=0)
+            ax.plot(np.arange(1, n + 1) * 1000, level, color="grey", ls="--", lw=1)
+            handles.append(Line2D([], [], color="grey", ls="--", lw=1, label="zero action"))
+        for seed in sorted(seeds_drawn):
+            marker, ls, _ = SEED_STYLES[(seed - 1) % len(SEED_STYLES)]
+            handles.append(Line2D([], [], color="black", marker=marker, ls=ls, ms=3, lw=0.9, label=f"seed {seed}"))
+        if not seeds_drawn:
+            ax.text(0.5, 0.5, "no runs yet", transform=ax.transAxes, ha="center", va="center", fontsize=11)
+        flags = {v["flags"] for v in summaries[env_id]["gcqs"]["seeds"].values()}
+        ax.set_title(env_id + (f"\ngcqs {flags.pop()}" if len(flags) == 1 and "" not in flags else ""), fontsize=9)
+        ax.set(xlabel="episodes", ylabel="test success", ylim=(-0.02, 1.02), xlim=(0, TASKS[env_id] * 1000 + 500))
+        ax.grid(alpha=0.3)
+        if handles:
+            ax.legend(handles=handles, fontsize=6.5, loc="upper left")
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(Path(out) / "tasks.png", dpi=100)
+    plt.close(fig)
+    text = ("# GCQS against DDPG+HER on the paper's Fetch and Hand tasks (Fig. 5)\n\n"
+            "One-block protocol (batch 1024, 1000 episodes and 2000 updates per epoch, one torch thread per run). "
+            "Episodes to a level: the first epoch whose success reaches it (-: not reached); the seed mean is "
+            "over the seeds with the most epochs. Wall time from the manifest; its split is of the summed "
+            "per-epoch rollout, update and evaluation times. Drawn by "
+            "`python benchmarks/plot.py --tasks` from benchmarks/results/{task}/blocks1/.\n\n"
+            + "\n".join(texts))
+    (Path(out) / "tasks.md").write_text(text)
+    return summaries, text
+
+
 
 def main(args):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.tasks:
+        if args.default_reading not in READINGS:
+            raise SystemExit(f"--default-reading {args.default_reading!r}: expected one of {', '.join(READINGS)}")
+        _, text = plot_tasks(args.tasks_results, out, args.ablations, args.default_reading)
+        print(text)
+        print(f"figures in {out}: tasks.png, tasks.md")
+        return
     runs = load_runs(args.runs) if args.runs else load_results(args.results)
     if not runs:
         raise SystemExit(f"no runs found in {', '.join(args.runs) if args.runs else args.results}: expected "

@@ -486,3 +486,95 @@ def test_mechanism_tables_of_the_old_and_new_default(tmp_path):
     assert "| 1 | 1000 | 0.000 | 0.200 | -0.000 | 0.000 | - |" in new
     assert "| 3 | 3000 | 0.200 | 0.200 | -1.000 | 3000 | -2.500 |" in new
     assert "## F2, seed 4: missing (blocks1/gcqs-F2_seed4)" in new
+
+
+def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5)):
+    """A task run's progress.csv with per-epoch rollout / update / eval seconds, and a manifest."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "progress.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["epoch", "episodes", "updates", "success_rate", "wall_s",
+                                          "rollout_s", "update_s", "eval_s"])
+        w.writeheader()
+        for i, s in enumerate(success):
+            w.writerow({"epoch": i + 1, "episodes": 1000 * (i + 1), "updates": 2000 * (i + 1), "success_rate": s,
+                        "wall_s": sum(split) * (i + 1), "rollout_s": split[0], "update_s": split[1],
+                        "eval_s": split[2]})
+    manifest = {"machine": {"cpu": "AMD EPYC"}, "prior_dtype": "float32"}
+    if wall is not None:
+        manifest["wall_s"] = wall
+    if extra_args is not None:
+        manifest["extra_args"] = extra_args
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
+    root = tmp_path / "results"
+    reach = root / "fetchreach" / "blocks1"
+    write_task_run(reach / "gcqs_seed1", [0.5, 0.95, 1.0, 1.0, 1.0], wall=7200)
+    write_task_run(reach / "gcqs_seed2", [0.3, 0.86, 0.9, 1.0, 1.0], wall=3600)  # mean 0.4 0.905 0.95 1 1
+    write_task_run(reach / "ddpg_her_seed1", [0.2, 0.5, 0.9, 1.0, 1.0])
+    write_task_run(reach / "ddpg_her_seed2", [0.2, 0.7, 0.95, 1.0, 1.0])  # mean 0.2 0.6 0.925 1 1
+    (root / "fetchreach" / "zero_action.json").write_text(json.dumps({"1": [0.0, 0.03], "2": [0.04, 0.02]}))
+    rotate = root / "handmanipulateblockrotatez" / "blocks1"
+    write_task_run(rotate / "gcqs_seed1", [0.1, 0.4, 0.6], extra_args="--subgoal-fraction 0.2")
+    write_task_run(rotate / "ddpg_her_seed1", [0.0, 0.2, 0.5])
+    write_task_run(rotate / "ddpg_her_seed2", [0.01, 0.02, 0.04])  # never leaves zero actions' 0.01 + 0.05
+    (root / "handmanipulateblockrotatez" / "zero_action.json").write_text(json.dumps({"1": [0.01], "2": [0.0, 0.01]}))
+    slide = root / "fetchslide" / "blocks1"
+    write_task_run(slide / "ddpg_her_seed1", [0.0, 0.1])
+    out = tmp_path / "fig"
+    plot.main(plot.Args(tasks=True, tasks_results=str(root), out=str(out), ablations=None))
+    assert (out / "tasks.png").stat().st_size > 10000
+    md = (out / "tasks.md").read_text()
+    # per seed: episodes to 0.3 / 0.45 / 0.6 / 0.9, final, best, wall h, split of 1 / 3 / 0.5 s
+    assert "| gcqs | 1 | 5 | 1k | 1k | 2k | 2k | 1.00 | 1.00 | 2.00 | 22% / 67% / 11% | - | float32 / AMD EPYC |" in md
+    assert "| gcqs | 2 | 5 | 1k | 2k | 2k | 3k | 1.00 | 1.00 | 1.00 |" in md
+    # the seed means: gcqs 0.4 0.905 -> 0.3 at 1k, 0.45 0.6 0.9 at 2k; ddpg_her 0.2 0.6 0.925 -> 2k 2k 2k 3k
+    assert "| gcqs | mean of 1, 2 | 5 | 1k | 2k | 2k | 2k | 1.00 | 1.00 | 1.50 |" in md
+    assert "| ddpg_her | mean of 1, 2 | 5 | 2k | 2k | 2k | 3k | 1.00 | 1.00 |" in md
+    assert "Verdict: GCQS ahead of DDPG+HER by 1000 episodes to 0.9 (2000 against 3000; DDPG+HER/GCQS 1.50x)." in md
+    # BlockRotateZ: the D.5 column and line, the flags, and the seed that stays at the zero-action level
+    assert "| to 0.9 | to 0.5 | final |" in md
+    assert "D.5 (episodes to 0.5 test success, seed mean; the paper: GCQS the fewest): gcqs 3k (seeds 3k); " \
+           "ddpg_her - (seeds 3k, -)." in md
+    assert "--subgoal-fraction 0.2" in md
+    assert "- ddpg_her seed 2 never leaves the zero-action level: best 0.04 against zero actions' 0.01 (+0.05) " \
+           "in 3 epochs." in md
+    assert "seed 1 never leaves" not in md
+    # ddpg_her's seed mean (seeds 1, 2: 0.005 0.11 0.27) reaches no level, gcqs's 0.3 at 2k
+    assert "Verdict: GCQS ahead: its seed mean reaches 0.6 at 3000 episodes, DDPG+HER's not in 3000." in md
+    assert "Verdict: no verdict yet: gcqs has no runs." in md  # FetchSlide
+    assert "| gcqs | no runs yet |" in md and "Verdict: no verdict yet: gcqs has no runs and ddpg_her has no runs." in md
+
+
+def test_task_verdict_level_behind_and_neither():
+    def summary(curve):
+        success = np.array([curve])
+        episodes = np.arange(1, len(curve) + 1) * 1000
+        return {"curve": (episodes, success[0]), "final": curve[-1],
+                "reached": {t: plot.episodes_to(success, episodes, t) for t in plot.TASK_THRESHOLDS}}
+
+    assert plot.task_verdict(summary([0.1, 0.95]), summary([0.2, 0.91])) == \
+        "level: both seed means reach 0.9 at 2000 episodes"
+    assert plot.task_verdict(summary([0.1, 0.2, 0.7]), summary([0.3, 0.65, 0.95])) == \
+        "GCQS behind: DDPG+HER's seed mean reaches 0.9 at 3000 episodes, GCQS's not in 3000"
+    assert plot.task_verdict(summary([0.1, 0.2, 0.65]), summary([0.3, 0.6, 0.7])) == \
+        "GCQS behind DDPG+HER by 1000 episodes to 0.6 (3000 against 2000; DDPG+HER/GCQS 0.67x)"
+    assert plot.task_verdict(summary([0.0, 0.1]), summary([0.05, 0.2])) == \
+        "neither seed mean reaches 0.3 (finals GCQS 0.10, DDPG+HER 0.20)"
+
+
+def test_tasks_fetchpush_panel_takes_the_default_reading(tmp_path):
+    root = tmp_path / "results"
+    push = root / "fetchpush" / "blocks1"
+    write_task_run(push / "gcqs_seed1", [0.1, 0.2])
+    write_task_run(push / "ddpg_her_seed1", [0.1, 0.3])
+    ablations = tmp_path / "ablations"
+    write_task_run(ablations / "blocks1" / "gcqs-F2_seed1", [0.5, 0.95],
+                   extra_args="--prior-eps 1e-16 --prior-min-log-std -0.5")
+    summaries, _ = plot.plot_tasks(root, tmp_path, ablations, "all")
+    assert summaries["FetchPush-v4"]["gcqs"]["final"] == 0.2
+    summaries, md = plot.plot_tasks(root, tmp_path, ablations, "F2")
+    assert summaries["FetchPush-v4"]["gcqs"]["final"] == 0.95
+    assert "--prior-eps 1e-16 --prior-min-log-std -0.5" in md
+    assert summaries["FetchPush-v4"]["ddpg_her"]["final"] == 0.3
