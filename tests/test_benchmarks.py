@@ -1,6 +1,5 @@
 """The FetchPush benchmarks: the zero-action reference scores the goals the scripts are tested on;
 the run launcher checks its flags before starting anything."""
-import importlib.util
 import json
 import re
 import subprocess
@@ -17,10 +16,7 @@ from conftest import RL_SCRIPTS, ROOT, load
 
 
 def load_compare():
-    spec = importlib.util.spec_from_file_location("fetchpush_compare", ROOT / "benchmarks" / "fetchpush_compare.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("benchmarks/fetchpush_compare")
 
 
 class ZeroActor(torch.nn.Module):
@@ -86,10 +82,7 @@ def test_fetchpush_runs_rejects_bad_flags_before_any_run(flags, message, tmp_pat
 
 
 def load_diagnose():
-    spec = importlib.util.spec_from_file_location("gcqs_diagnose", ROOT / "benchmarks" / "gcqs_diagnose.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("benchmarks/gcqs_diagnose")
 
 
 def test_diagnose_approach_states_and_components_along_gripper_to_object():
@@ -115,10 +108,7 @@ def test_diagnose_approach_states_and_components_along_gripper_to_object():
 
 
 def load_antmaze_speed():
-    spec = importlib.util.spec_from_file_location("antmaze_speed", ROOT / "benchmarks" / "antmaze_speed.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("benchmarks/antmaze_speed")
 
 
 @pytest.mark.parametrize("updates_per_cycle", [40, 160])
@@ -179,10 +169,7 @@ def test_committed_benchmark_json_holds_no_absolute_path():
 
 
 def load_runs():
-    spec = importlib.util.spec_from_file_location("fetchpush_runs", ROOT / "benchmarks" / "fetchpush_runs.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("benchmarks/fetchpush_runs")
 
 
 def test_fetchpush_runs_paths_and_commands_on_fetchpush_are_the_committed_ones(monkeypatch):
@@ -280,10 +267,7 @@ def test_fetchpush_runs_rejects_an_unknown_env_id_in_one_line(env_id, message, t
 
 
 def load_zero_action():
-    spec = importlib.util.spec_from_file_location("zero_action", ROOT / "benchmarks" / "zero_action.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load("benchmarks/zero_action")
 
 
 def test_zero_action_any_task_repeats_the_fetchpush_reference():

@@ -24,13 +24,19 @@ CURVES = {
 }
 
 
-def write_run(folder, success):
+def write_progress(folder, rows):
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / "progress.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["epoch", "episodes", "updates", "success_rate"])
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
-        for i, s in enumerate(success):
-            w.writerow({"epoch": i + 1, "episodes": 1000 * (i + 1), "updates": 2000 * (i + 1), "success_rate": s})
+        w.writerows(rows)
+
+
+def write_run(folder, success, **per_epoch):
+    """progress.csv of a run with this success per epoch (1000 episodes, 2000 updates each) and further
+    columns of one value in every epoch."""
+    write_progress(folder, [{"epoch": i + 1, "episodes": 1000 * (i + 1), "updates": 2000 * (i + 1),
+                             "success_rate": s, **per_epoch} for i, s in enumerate(success)])
 
 
 def make_results(tmp_path):
@@ -451,14 +457,6 @@ def test_episode_ratios_of_the_default_reading_against_ddpg_her(tmp_path):
                                  "- 0.6: - (F2 not reached, ddpg_her 12000)"]
 
 
-def write_progress(folder, rows):
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / "progress.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-
-
 def test_mechanism_tables_of_the_old_and_new_default(tmp_path):
     runs = {("results", "gcqs", 2): [0.1] * 20, ("ablations", "gcqs-F2", 2): [0.1] * 20}
     results, ablations = make_reading_tree(tmp_path, runs)
@@ -489,22 +487,14 @@ def test_mechanism_tables_of_the_old_and_new_default(tmp_path):
 
 
 def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5)):
-    """A task run's progress.csv with per-epoch rollout / update / eval seconds, and a manifest."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / "progress.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["epoch", "episodes", "updates", "success_rate", "wall_s",
-                                          "rollout_s", "update_s", "eval_s"])
-        w.writeheader()
-        for i, s in enumerate(success):
-            w.writerow({"epoch": i + 1, "episodes": 1000 * (i + 1), "updates": 2000 * (i + 1), "success_rate": s,
-                        "wall_s": sum(split) * (i + 1), "rollout_s": split[0], "update_s": split[1],
-                        "eval_s": split[2]})
+    """A task run: per-epoch rollout / update / eval seconds in progress.csv, and a manifest."""
+    write_run(folder, success, rollout_s=split[0], update_s=split[1], eval_s=split[2])
     manifest = {"machine": {"cpu": "AMD EPYC"}, "prior_dtype": "float32"}
     if wall is not None:
         manifest["wall_s"] = wall
     if extra_args is not None:
         manifest["extra_args"] = extra_args
-    (folder / "manifest.json").write_text(json.dumps(manifest))
+    write_manifest(folder, **manifest)
 
 
 def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
