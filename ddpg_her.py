@@ -306,7 +306,8 @@ def update(batch, actor, actor_target, critic, critic_target, actor_optimizer, c
     optimizer_step(actor_optimizer, actor_loss, actor)
     optimizer_step(critic_optimizer, critic_loss, critic)
 
-    return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(), "mean_q": q.mean().detach()}
+    return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(), "mean_q": q.mean().detach(),
+            "abs_action": a_pi.abs().mean().detach()}  # |pi(s, g')|: does the policy move at all
 
 
 # ---------------------------------------------------------------------------------------------
@@ -451,7 +452,7 @@ def main(args):
 # Running it: checkpoints, many workers, input checks (not needed to follow the algorithm)
 # =============================================================================================
 PROGRESS_COLUMNS = ["epoch", "episodes", "env_steps", "updates", "success_rate", "train_success_rate",
-                    "critic_loss", "actor_loss", "mean_q", "wall_s", "rollout_s", "update_s", "eval_s"]
+                    "critic_loss", "actor_loss", "mean_q", "abs_action", "wall_s", "rollout_s", "update_s", "eval_s"]
 
 
 class EpochLog:
@@ -481,6 +482,7 @@ def log_epoch(run, writer, state, log, success_rate, lengths, eval_s):
     state.rows.append(row)
     scalars = {"eval/success_rate": success_rate, "train/success_rate": row["train_success_rate"],
                **{f"losses/{key}": means[key] for key in ("critic_loss", "actor_loss", "mean_q")},
+               "policy/abs_action": means["abs_action"],
                "charts/SPS": int(state.env_steps / (time.time() - run.start_time)), "charts/episodes": state.episodes,
                "charts/env_steps": state.env_steps, "time/rollout_s": row["rollout_s"],
                "time/update_s": row["update_s"], "time/eval_s": row["eval_s"]}

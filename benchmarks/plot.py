@@ -952,6 +952,7 @@ TASK_SCRIPTS = ("gcqs", "ddpg_her")
 TASK_THRESHOLDS = (0.3, 0.45, 0.6, 0.9)
 D5_TASK, D5_THRESHOLD = "HandManipulateBlockRotateZ-v1", 0.5  # the paper's D.5 reading on this task
 ZERO_MARGIN = 0.05  # a seed whose best test success is within this of its zero-action level has not left it
+STUCK_COLUMNS = ("critic_loss", "mean_q", "abs_action", "log_std", "kl")  # shown for such a seed's last epoch
 
 
 def task_runs(results_root, env_id, ablations=None, default_reading="all"):
@@ -995,7 +996,7 @@ def task_summary(env_id, seed_runs, zero):
         seeds[seed] = {"epochs": len(episodes), "reached": {t: episodes_to(success, episodes, t) for t in thresholds},
                        "final": float(success[0, -1]), "best": float(success.max()), "wall": wall, "split": split,
                        "flags": manifest_of(run).get("extra_args") or "", "setup": run_setup("-", manifest_of(run)),
-                       "zero": None if level is None else float(max(level)),
+                       "zero": None if level is None else float(max(level)), "last": run["rows"][-1],
                        "stuck": level is not None and success.max() <= max(level) + ZERO_MARGIN}
     mean_seeds = [s for s, v in seeds.items() if v["epochs"] == n_full]
     summary = {"seeds": seeds, "mean_seeds": mean_seeds, "partial": [s for s in seeds if s not in mean_seeds],
@@ -1076,8 +1077,10 @@ def task_table(env_id, summaries):
     for script in TASK_SCRIPTS:
         for seed, v in summaries[script]["seeds"].items():
             if v["stuck"]:
+                logged = ", ".join(f"{key} {v['last'][key]:.3g}" for key in STUCK_COLUMNS if key in v["last"])
                 lines.append(f"- {script} seed {seed} never leaves the zero-action level: best {v['best']:.2f} "
-                             f"against zero actions' {v['zero']:.2f} (+{ZERO_MARGIN}) in {v['epochs']} epochs.")
+                             f"against zero actions' {v['zero']:.2f} (+{ZERO_MARGIN}) in {v['epochs']} epochs"
+                             + (f"; epoch {v['epochs']}: {logged}" if logged else "") + ".")
     return "\n".join(lines) + "\n"
 
 

@@ -86,6 +86,7 @@ def test_actor_loss_is_minus_q_plus_action_penalty(action_l2):
     assert (a**2).mean() > 0.01  # the penalty term is not negligible here
     losses = run_update(batch, actor, actor_t, critic, critic_t, m.Args(action_l2=action_l2))
     torch.testing.assert_close(losses["actor_loss"], expected)
+    torch.testing.assert_close(losses["abs_action"], a.abs().mean())
 
 
 def test_update_steps_each_net_on_its_own_loss_at_the_same_parameters():
@@ -124,7 +125,7 @@ def test_update_moves_online_nets_only():
     online = [p.clone() for p in (*actor.parameters(), *critic.parameters())]
     targets = [p.clone() for p in (*actor_t.parameters(), *critic_t.parameters())]
     losses = run_update(batch, actor, actor_t, critic, critic_t, m.Args())
-    assert set(losses) == {"critic_loss", "actor_loss", "mean_q"}
+    assert set(losses) == {"critic_loss", "actor_loss", "mean_q", "abs_action"}
     assert all(torch.isfinite(v) for v in losses.values())
     assert all(not torch.equal(b, a) for b, a in zip(online, (*actor.parameters(), *critic.parameters())))
     assert all(torch.equal(b, a) for b, a in zip(targets, (*actor_t.parameters(), *critic_t.parameters())))

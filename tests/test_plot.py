@@ -486,9 +486,9 @@ def test_mechanism_tables_of_the_old_and_new_default(tmp_path):
     assert "## F2, seed 4: missing (blocks1/gcqs-F2_seed4)" in new
 
 
-def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5)):
-    """A task run: per-epoch rollout / update / eval seconds in progress.csv, and a manifest."""
-    write_run(folder, success, rollout_s=split[0], update_s=split[1], eval_s=split[2])
+def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5), **logged):
+    """A task run: per-epoch rollout / update / eval seconds (and `logged` columns) in progress.csv, a manifest."""
+    write_run(folder, success, rollout_s=split[0], update_s=split[1], eval_s=split[2], **logged)
     manifest = {"machine": {"cpu": "AMD EPYC"}, "prior_dtype": "float32"}
     if wall is not None:
         manifest["wall_s"] = wall
@@ -508,7 +508,8 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     rotate = root / "handmanipulateblockrotatez" / "blocks1"
     write_task_run(rotate / "gcqs_seed1", [0.1, 0.4, 0.6], extra_args="--subgoal-fraction 0.2")
     write_task_run(rotate / "ddpg_her_seed1", [0.0, 0.2, 0.5])
-    write_task_run(rotate / "ddpg_her_seed2", [0.01, 0.02, 0.04])  # never leaves zero actions' 0.01 + 0.05
+    write_task_run(rotate / "ddpg_her_seed2", [0.01, 0.02, 0.04],  # never leaves zero actions' 0.01 + 0.05
+                   critic_loss=0.002, mean_q=-31.5, abs_action=0.9871)
     (root / "handmanipulateblockrotatez" / "zero_action.json").write_text(json.dumps({"1": [0.01], "2": [0.0, 0.01]}))
     slide = root / "fetchslide" / "blocks1"
     write_task_run(slide / "ddpg_her_seed1", [0.0, 0.1])
@@ -529,12 +530,13 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
            "ddpg_her - (seeds 3k, -)." in md
     assert "--subgoal-fraction 0.2" in md
     assert "- ddpg_her seed 2 never leaves the zero-action level: best 0.04 against zero actions' 0.01 (+0.05) " \
-           "in 3 epochs." in md
+           "in 3 epochs; epoch 3: critic_loss 0.002, mean_q -31.5, abs_action 0.987." in md
     assert "seed 1 never leaves" not in md
     # ddpg_her's seed mean (seeds 1, 2: 0.005 0.11 0.27) reaches no level, gcqs's 0.3 at 2k
     assert "Verdict: GCQS ahead: its seed mean reaches 0.6 at 3000 episodes, DDPG+HER's not in 3000." in md
     assert "Verdict: no verdict yet: gcqs has no runs." in md  # FetchSlide
-    assert "| gcqs | no runs yet |" in md and "Verdict: no verdict yet: gcqs has no runs and ddpg_her has no runs." in md
+    assert "| gcqs | no runs yet |" in md
+    assert "Verdict: no verdict yet: gcqs has no runs and ddpg_her has no runs." in md
 
 
 def test_task_verdict_level_behind_and_neither():
