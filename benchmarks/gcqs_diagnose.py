@@ -5,7 +5,8 @@ from its own replay buffer the way training draws it, reports:
 - the policy at relabelled goals g' and at desired goals g: mean log-std, |tanh(mu)|;
 - for gcqs, the two forces on mu in Algorithm 1's step 2 (Eq. 15) at the desired goal, per sample
   and action dimension: the gradient of beta * KL (to the subgoal prior of Eq. 14) and of -Q; and
-  how far mu(s, g) sits from the prior's components, in units of the prior's sigma;
+  how far mu(s, g) sits from the prior's components, in units of the prior's sigma (the KL and the
+  sigma as the run's update took them, with its `--prior-eps` and `--prior-min-log-std`);
 - for ddpg_her, the gradient of -Q and of the action-L2 term on the actor's output;
 - for wgcsl, |pi(s, g)| at relabelled and at desired goals, and on a policy minibatch (every goal relabelled, as training draws it): the advantage,
   the weight and the share above the BAW percentile, split by whether the object moves between t
@@ -64,6 +65,17 @@ class Args:
     """beta of the step-2 figures (default: the run's own; set it to see the KL a `--beta 0` run would feel)"""
     out: Optional[str] = None
     """also write the figures to this JSON file"""
+
+
+def step2_kl(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight, run_args):
+    """Eq. (15)'s KL as the run's `gcqs.update` took it: the prior's log-std floored at `--prior-min-log-std` and
+    its density at `--prior-eps` (runs from before the flags: neither). Returns the KL and the floored log-std."""
+    floor = run_args.get("prior_min_log_std")
+    if floor is not None:
+        prior_log_std = prior_log_std.clamp(min=floor)
+    kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight,
+                          run_args.get("prior_eps", 0.0))
+    return kl, prior_log_std
 
 
 def quantiles(x):
@@ -231,9 +243,10 @@ def diagnose(ckpt, args):
     has_prior = torch.as_tensor(np.bincount(row_sample, minlength=args.batch_size) > 0)
     row_sample = torch.as_tensor(row_sample)
     subgoal = to_input(data["ag"][sample["ep"][row_sample.numpy()], row_t])
-    prior_mu, prior_log_std = gcqs.prior_forward(actor_target, torch.cat([obs[row_sample], subgoal], -1),
-                                                 torch.float32, run_args["prior_chunk_rows"])
-    kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
+    prior_mu, raw_log_std = gcqs.prior_forward(actor_target, torch.cat([obs[row_sample], subgoal], -1),
+                                               torch.float32, run_args["prior_chunk_rows"])
+    row_log_weight = torch.as_tensor(row_log_weight)
+    kl, prior_log_std = step2_kl(u, mu, log_std, prior_mu, raw_log_std, row_sample, row_log_weight, run_args)
     kl = torch.where(has_prior, kl, 0.0)  # a sample without subgoals has no KL term (`--subgoals ahead`)
     q = critic(x_g, torch.tanh(u)).min(0).values
     g_kl_mu, g_kl_std = torch.autograd.grad((beta * kl).sum(), [mu, log_std], retain_graph=True)
@@ -252,18 +265,21 @@ def diagnose(ckpt, args):
         "batch_grad_beta_kl_wrt_mu": g_kl_mu.sum(0).abs().mean().item(),
         "batch_grad_neg_q_wrt_mu": g_q_mu.sum(0).abs().mean().item(),
         "mu_to_prior_in_prior_sigmas": quantiles(distance),
-        "prior_sigma": quantiles(prior_log_std.exp()),
+        "prior_eps": run_args.get("prior_eps", 0.0),
+        "prior_min_log_std": run_args.get("prior_min_log_std"),
+        "prior_sigma": quantiles(prior_log_std.exp()),  # as the KL takes it, after the floor
+        "prior_sigma_before_floor": quantiles(raw_log_std.exp()),
         "policy_sigma": quantiles(log_std.exp()),
         "prior_components_per_sample": len(row_sample) / args.batch_size,
     }
 
     # which way each force of step 2 pulls mu along gripper -> object, averaged over noise draws
-    row_weight = torch.as_tensor(row_log_weight).exp()  # count / K, sums to 1 per sample
+    row_weight = row_log_weight.exp()  # count / K, sums to 1 per sample
     prior_action = torch.zeros_like(mu).index_add_(0, row_sample, torch.tanh(prior_mu) * row_weight[:, None])
     kl_descent, q_descent = torch.zeros_like(mu), torch.zeros_like(mu)
     for _ in range(args.noise_draws):
         u = mu + log_std.exp() * torch.randn_like(mu)
-        kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample, torch.as_tensor(row_log_weight))
+        kl, _ = step2_kl(u, mu, log_std, prior_mu, raw_log_std, row_sample, row_log_weight, run_args)
         kl = torch.where(has_prior, kl, 0.0)
         q = critic(x_g, torch.tanh(u)).min(0).values
         (g_kl,) = torch.autograd.grad((beta * kl).sum(), mu)

@@ -1,6 +1,7 @@
 """The FetchPush benchmarks: the zero-action reference scores the goals the scripts are tested on;
 the run launcher checks its flags before starting anything."""
 import json
+import math
 import re
 import subprocess
 import sys
@@ -321,3 +322,29 @@ def test_zero_action_writes_the_levels_per_seed_and_epoch(tmp_path):
         za.main(za.Args(env_id="FetchReach-v4", n_test_rollouts=3))
     with pytest.raises(SystemExit, match="use FetchSlide-v4"):
         za.main(za.Args(env_id="FetchSlide-v2", results=str(tmp_path)))
+
+
+def test_diagnose_takes_the_kl_with_the_runs_floors():
+    """The step-2 KL of the diagnosis is the one the run's update took: floored log-std, density at p + eps."""
+    d = load_diagnose()
+    gcqs = d.gcqs
+    torch.manual_seed(0)
+    mu, log_std = torch.zeros(2, 4), torch.full((2, 4), -0.6)
+    u = mu + log_std.exp() * torch.randn(2, 4)
+    row_sample = torch.tensor([0, 0, 1])
+    prior_mu = torch.tensor([[0.3] * 4, [-0.2] * 4, [4.0] * 4])  # sample 1's only component is far from u
+    prior_log_std = torch.full((3, 4), -3.0)  # narrower than the floor
+    row_log_weight = torch.log(torch.tensor([0.5, 0.5, 1.0]))
+    floors = {"prior_eps": 1e-16, "prior_min_log_std": -0.5}
+    kl, used = d.step2_kl(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight, floors)
+    assert torch.equal(used, torch.full((3, 4), -0.5))
+    expected = gcqs.kl_estimate(u, mu, log_std, prior_mu, torch.full((3, 4), -0.5), row_sample, row_log_weight, 1e-16)
+    torch.testing.assert_close(kl, expected)
+    log_pi = gcqs.gaussian_log_prob(u, mu, log_std)
+    assert kl[1] <= log_pi[1] - math.log(1e-16) + 1e-4
+    # a run from before the flags: neither floor, the exact log density (far larger here)
+    bare, used = d.step2_kl(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight, {})
+    assert torch.equal(used, prior_log_std)
+    torch.testing.assert_close(bare, gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample,
+                                                      row_log_weight))
+    assert (bare > kl + 1.0).all()
