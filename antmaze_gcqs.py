@@ -18,7 +18,8 @@ Against the paper's benchmark (HIGL / PIG / BEAG) and gcqs.py, one line each (do
 - Observation: torso x, y, then gymnasium's 27 ant values (the benchmark's 30 less t/1000); `--contact-forces`: +78.
 - Eq. (14)'s prior: K = `--n-subgoals` (16) draws with replacement from the allowed achieved goals, not all T+1.
 - Eq. (15)'s KL: against log(p + 1e-16) (`--prior-eps`, the public code's); the prior's log-std floored at -0.5
-  (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill).
+  (`--prior-min-log-std`, in neither: without it the prior is the policy itself and holds it at a standstill), as in
+  gcqs.py, where FetchPush stalls without them.
 - gamma 0.995 (the paper's 0.98, BEAG's 0.99: at 0.99 the U maze's test goal, 300-500 steps away, is worth within 5
   of the floor -100, and no run passed the corner); 160 updates a cycle in 16 blocks of 10, so 16 target updates
   (Table 1: 40 and one; gcqs.py's GPU form: 13 blocks of 40). At 4x Table 1's updates per env step U's cells come
@@ -126,10 +127,12 @@ class Args:
     beta: float = 0.2
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
     prior_eps: float = 1e-16
-    """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
+    """KL of Eq. (15) against log(p + eps), p the prior's density, as the public code (0: the exact log p).
+    Bounds the KL by log pi(u) - log eps; gcqs.py's default too (docs/antmaze-record.md, docs/results-fetchpush.md)."""
     prior_min_log_std: Optional[float] = -0.5
-    """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own); bounds the KL's pull
-    on mu, beta |mu - mu_j| / sigma_j^2 (not in the paper; without it the policy stands still: docs/antmaze.md)"""
+    """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own, no floor).
+    Bounds the KL's pull on mu, beta |mu - mu_j| / sigma_j^2 (not in the paper); without it the ant stands still on U
+    (docs/antmaze.md) and FetchPush stalls on 4 seeds of 5 (docs/results-fetchpush.md)."""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"

@@ -15,7 +15,8 @@ Deviations from the paper and its public code, one line each (detail: README, "g
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
 - Eq. (14) in a fast form: subgoals within `--subgoal-merge-tol` merged, chunked, `--prior-dtype` (docs/speed.md).
 - Neither actor loss has an action L2 penalty (nor has the public code); `ddpg_her.py` has `--action-l2`.
-- Eq. (15)'s KL takes the prior's exact log density; the public code's log(p + 1e-16) is `--prior-eps 1e-16`.
+- Eq. (15)'s KL against log(p + 1e-16) (`--prior-eps`, the public code's), the prior's log-std floored at -0.5
+  (`--prior-min-log-std`, in neither: without it FetchPush stalls on 4 seeds of 5; `antmaze_gcqs.py` shares both).
 - Line 9's TD target samples a' from the target actor pi'(s', g'); Algorithm 1 writes pi.
 - The TD target is clipped to [-1/(1-gamma), 0], the range of returns of the rewards -1 / 0.
 - One Polyak step of the targets (line 14) per block of `--n-batches` updates; Algorithm 1 puts it in the update loop.
@@ -99,11 +100,13 @@ class Args:
     """probability that a sampled transition's goal is relabelled with a future achieved goal"""
     beta: float = 0.2
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
-    prior_eps: float = 0.0
-    """KL of Eq. (15) against log(p + eps), p the prior's density (public code: 1e-16; bounds the KL); 0: log p"""
-    prior_min_log_std: Optional[float] = None
-    """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own); bounds the KL's pull
-    on mu, beta |mu - mu_j| / sigma_j^2"""
+    prior_eps: float = 1e-16
+    """KL of Eq. (15) against log(p + eps), p the prior's density, as the public code (0: the exact log p).
+    Bounds the KL by log pi(u) - log eps; without it `--subgoals future` reached 1e14 on FetchPush."""
+    prior_min_log_std: Optional[float] = -0.5
+    """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own, no floor).
+    Bounds the KL's pull on mu, beta |mu - mu_j| / sigma_j^2; without it FetchPush stalled on 4 seeds of 5.
+    Measured on FetchPush and AntMaze U: docs/results-fetchpush.md, docs/antmaze.md."""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term of Q-BC, Eq. (12) (0: the paper's "no BC" ablation)"""
     bc_action: Literal["mean", "sample"] = "mean"
@@ -799,6 +802,8 @@ def prepare(args):
     ckpt = None
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume, "--resume")
+        for key, before in (("prior_eps", 0.0), ("prior_min_log_std", None)):
+            ckpt["args"].setdefault(key, before)  # a checkpoint from before these flags ran without the floors
         args = resumed_args(args, ckpt, world_size)
     elif args.evaluate is not None:
         ckpt = load_checkpoint(args.evaluate, "--evaluate")

@@ -264,3 +264,20 @@ def test_ctrl_c_ends_with_one_line_naming_the_checkpoint(script, tmp_path):
     proc = run_in_process(script, [*command[2:4], "--n-epochs", str(done + 1)], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(read_progress(ckpt.parent)) == done + 1
+
+
+def test_a_checkpoint_from_before_the_kl_floors_resumes_without_them(tmp_path, monkeypatch):
+    """gcqs.py's defaults bound Eq. (15)'s KL (--prior-eps 1e-16, --prior-min-log-std -0.5); a checkpoint whose
+    settings predate the two flags was trained with the exact density and no floor, and resumes so."""
+    gcqs = load("gcqs")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(gcqs, "stop_on_ctrl_c", lambda *a: None)  # no SIGINT handler in the test process
+    settings = {k: v for k, v in vars(gcqs.Args()).items() if k not in ("prior_eps", "prior_min_log_std")}
+    for saved, expected in ((settings, (0.0, None)),
+                            ({**settings, "prior_eps": 1e-16, "prior_min_log_std": -0.5}, (1e-16, -0.5))):
+        path = tmp_path / "runs" / "old" / "checkpoint.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"script": "gcqs", "args": saved, "epoch": 1, "buffer": {}, "run_name": "old"}, path)
+        args = gcqs.prepare(gcqs.Args(resume=str(path), n_epochs=2))[0]
+        assert (args.prior_eps, args.prior_min_log_std) == expected
+    assert (gcqs.Args().prior_eps, gcqs.Args().prior_min_log_std) == (1e-16, -0.5)

@@ -359,7 +359,7 @@ def test_prior_min_log_std_floors_the_priors_spread_in_the_kl_step():
         critic_opt = torch.optim.Adam(critic.parameters(), lr=0.0)  # the critic step moves nothing
         torch.manual_seed(7)
         losses = gcqs.update(batch, subgoals, actor, actor_t, critic, critic_t, actor_opt, critic_opt,
-                             gcqs.Args(beta=0.2, prior_min_log_std=floor))
+                             gcqs.Args(beta=0.2, prior_eps=0.0, prior_min_log_std=floor))
         return losses, [p.detach().clone() for p in actor.parameters()]
 
     (exact, exact_actor), (floored, floored_actor) = step(-5.0, None), step(-5.0, -1.0)

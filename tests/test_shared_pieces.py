@@ -235,3 +235,12 @@ def test_only_some_torchrun_variables_is_a_clear_error(script, monkeypatch, caps
     with pytest.raises(SystemExit) as exc:
         m.init_distributed(m.Args())
     assert exc.value.code == 2 and "only some of torchrun's" in capsys.readouterr().err
+
+
+def test_the_two_gcqs_scripts_share_the_defaults_of_eqs_14_15():
+    """GCQS is one method: gcqs.py and antmaze_gcqs.py weigh and bound the subgoal step alike (the KL floors were
+    measured on AntMaze U and on FetchPush; docs/results-fetchpush.md)."""
+    gcqs, antmaze = load("gcqs"), load("antmaze_gcqs")
+    for field in ("beta", "prior_eps", "prior_min_log_std", "bc_coef", "bc_action", "subgoals"):
+        assert getattr(antmaze.Args(), field) == getattr(gcqs.Args(), field), field
+    assert (gcqs.Args().prior_eps, gcqs.Args().prior_min_log_std) == (1e-16, -0.5)
