@@ -36,7 +36,7 @@ stdout and in the table) and the rest is still drawn: a script's curves and tabl
 complete runs, or, where it has none, its partial ones up to their common length.
 
 python benchmarks/plot.py --results benchmarks/results/fetchpush --out benchmarks/figures
-python benchmarks/plot.py --tasks --out benchmarks/figures   # add --default-reading F2 once decided
+python benchmarks/plot.py --tasks --out benchmarks/figures   # FetchPush's gcqs: --default-reading (F2)
 """
 import csv
 import glob
@@ -93,9 +93,9 @@ class Args:
     """write subgoals.png, subgoals.md and subgoals_mechanism.md: the GCQS readings (all, future, ahead,
     F2, F0, F2-future, beta0, rawstep2) on blocks1 beside ddpg_her, and the decision rule for the
     default reading (with `--results` only)"""
-    default_reading: str = "all"
+    default_reading: str = "F2"
     """the reading pooled over seeds 1-5 against ddpg_her in subgoals.md ("default vs DDPG+HER") and
-    shown per epoch beside all in subgoals_mechanism.md"""
+    shown per epoch beside all in subgoals_mechanism.md (F2: gcqs.py's defaults, chosen by the rule on seeds 1-3)"""
     tasks: bool = False
     """draw only tasks.png and tasks.md instead: the paper's Fig. 5, a panel per task of
     benchmarks/fetchpush_runs.py (gcqs and ddpg_her, each seed and the seed mean, the zero-action level),
@@ -390,10 +390,10 @@ def plot_ablations(runs, ablations, out):
 # GCQS readings on the one-block protocol: name -> (folder: results or ablations, run names, what it is)
 F2_FLAGS, F0_FLAGS = "--prior-eps 1e-16 --prior-min-log-std -0.5", "--prior-eps 1e-16 --prior-min-log-std 0"
 READINGS = {
-    "all": ("results", ("gcqs",), "subgoals ag[0..T] (the default so far)"),
+    "all": ("results", ("gcqs",), "subgoals ag[0..T], no KL floors (the default before them)"),
     "future": ("ablations", ("gcqs-sgfuture",), "--subgoals future"),
     "ahead": ("ablations", ("gcqs-sgahead",), "--subgoals ahead"),
-    "F2": ("ablations", ("gcqs-F2",), F2_FLAGS),
+    "F2": ("ablations", ("gcqs-F2",), f"{F2_FLAGS} (the default)"),
     "F0": ("ablations", ("gcqs-F0",), F0_FLAGS),
     "F2-future": ("ablations", ("gcqs-F2-future",), f"{F2_FLAGS} --subgoals future"),
     "beta0": ("ablations", ("gcqs-beta0", "gcqs-beta0-bcmean"), "--beta 0 (KL off), BC on the mean action"),

@@ -187,7 +187,8 @@ def md_rows(text):
 def test_subgoal_readings_table_and_decision(tmp_path, capsys):
     results, ablations = make_reading_tree(tmp_path)
     out = tmp_path / "fig"
-    plot.main(plot.Args(results=str(results), ablations=str(ablations), out=str(out), expected=("blocks1:20",)))
+    plot.main(plot.Args(results=str(results), ablations=str(ablations), out=str(out), expected=("blocks1:20",),
+                        default_reading="all"))  # the five-seed table of the reading before the floors
     assert (out / "subgoals.png").stat().st_size > 20_000
     text = (out / "subgoals.md").read_text()
     assert text in capsys.readouterr().out
