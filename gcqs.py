@@ -15,8 +15,7 @@ Deviations from the paper and its public code, one line each (detail: README, "g
 - Actions are stored and fed to the networks in [-1, 1] (divided by the env's max action).
 - Eq. (14) in a fast form: subgoals within `--subgoal-merge-tol` merged, chunked, `--prior-dtype` (docs/speed.md).
 - Neither actor loss has an action L2 penalty (nor has the public code); `ddpg_her.py` has `--action-l2`.
-- Eq. (15)'s KL against log(p + 1e-16) (`--prior-eps`, the public code's), the prior's log-std floored at -0.5
-  (`--prior-min-log-std`, in neither: without it FetchPush stalls on 4 seeds of 5; `antmaze_gcqs.py` shares both).
+- Eq. (15)'s KL floors the prior's log-std at -0.5 (`--prior-min-log-std`, in neither); log(p + 1e-16) is the code's.
 - Line 9's TD target samples a' from the target actor pi'(s', g'); Algorithm 1 writes pi.
 - The TD target is clipped to [-1/(1-gamma), 0], the range of returns of the rewards -1 / 0.
 - One Polyak step of the targets (line 14) per block of `--n-batches` updates; Algorithm 1 puts it in the update loop.
