@@ -10,12 +10,14 @@ every task (the counts are of episodes, so they hold whatever the episode length
 HandManipulateBlockRotateZ-v1). The tasks (`--env-id`) and the epochs a run has unless `--n-epochs`
 says otherwise: FetchReach-v4 5; FetchPush-v4, FetchPickAndPlace-v4, FetchSlide-v4, HandReach-v3 and
 HandManipulateBlockRotateZ-v1 20. Only these ids are taken (Fetch ids at -v4, the only registered version).
+On the two Hand tasks `gcqs.py` runs with `--subgoal-fraction 0.2` (TASK_FLAGS: why, and what it buys).
 
 A finished run leaves, under `{results}/blocks{B}/{script}_seed{seed}/`:
 - `progress.csv`, the run's own per-epoch log;
 - `events.tfevents` (its TensorBoard file: relabel offsets, successful episode lengths);
-- `manifest.json`: env id and its T, command, commit, torch threads, machine, device, wall time, start and
-  end, and for GCQS the `--subgoals` reading and the prior dtype the run used (`subgoals`, `prior_dtype`).
+- `manifest.json`: env id and its T, command (with the task's flags, also as `task_flags`), commit, torch
+  threads, machine, device, wall time, start and end, and for GCQS the `--subgoals` reading and the prior
+  dtype the run used (`subgoals`, `prior_dtype`).
 `{results}` is by default `benchmarks/results/{task}`, the env id in lower case without its version
 (`fetchpush`, `fetchreach`, `fetchpickandplace`, `fetchslide`, `handreach`, `handmanipulateblockrotatez`).
 Runs already there with `--n-epochs` rows are skipped, so later calls add seeds without redoing
@@ -67,6 +69,11 @@ TASKS = {"FetchReach-v4": 5, "FetchPush-v4": 20, "FetchPickAndPlace-v4": 20, "Fe
          "HandReach-v3": 20, "HandManipulateBlockRotateZ-v1": 20}
 # the fixed counts of every run: per episode, so the same on every task
 COUNTS = ["--num-envs", "20", "--n-cycles", "50", "--n-batches", "40"]
+# flags a script's runs take on a task by this protocol (the manifest's `task_flags`): on the Hand tasks every
+# achieved goal differs, so Eq. (14) would run the target actor on B x (T+1) rows; 20 % of the subgoals
+# (the paper's D.1 finds GCQS robust to 20-100 %) make an update 5x cheaper there (docs/speed.md)
+TASK_FLAGS = {("gcqs", "HandReach-v3"): ["--subgoal-fraction", "0.2"],
+              ("gcqs", "HandManipulateBlockRotateZ-v1"): ["--subgoal-fraction", "0.2"]}
 
 
 @dataclass
@@ -227,8 +234,14 @@ def command(args, script, seed):
     """The command of a run from scratch (a manifest records it, as `recorded` writes it)."""
     return [sys.executable, str(ROOT / f"{script}.py"), "--env-id", args.env_id, "--seed", str(seed),
             "--n-epochs", str(args.n_epochs), *COUNTS, "--n-update-blocks", str(args.n_update_blocks),
-            "--batch-size", "1024", "--n-test-rollouts", "100"] + shlex.split(args.extra_args) + \
+            "--batch-size", "1024", "--n-test-rollouts", "100"] + task_flags(args, script) + \
+        shlex.split(args.extra_args) + \
         (["--cuda"] if args.cuda else [])
+
+
+def task_flags(args, script):
+    """The flags `script` takes on `--env-id` by this protocol (TASK_FLAGS; none on most tasks)."""
+    return list(TASK_FLAGS.get((script, args.env_id), []))
 
 
 def resume_command(args, script, checkpoint):
@@ -287,7 +300,7 @@ if __name__ == "__main__":
                     {"commit": commit, "commit_note": "HEAD at the snapshot (the run predates started.json)"}
                 (dest / "manifest.json").write_text(json.dumps({
                     "script": script, "seed": seed, "extra_args": args.extra_args, "env_id": args.env_id, "T": T,
-                    "n_epochs": args.n_epochs,
+                    "task_flags": " ".join(task_flags(args, script)), "n_epochs": args.n_epochs,
                     "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
                     "epochs_done": done, "complete": False, **started, **gcqs_reading(script, cwd),
                     "torch_threads": args.threads,
@@ -328,7 +341,7 @@ if __name__ == "__main__":
             wall_s = keep(cwd, dest)
             manifest = {
                 "script": script, "seed": seed, "extra_args": args.extra_args, "env_id": args.env_id, "T": T,
-                "n_epochs": args.n_epochs,
+                "task_flags": " ".join(task_flags(args, script)), "n_epochs": args.n_epochs,
                 "n_update_blocks": args.n_update_blocks, "batch_size": 1024, "episodes_per_epoch": 1000,
                 "command": recorded(cmd, args, script),
                 "resumed": bool(checkpoints), "commit": commit, "uncommitted_changes": dirty,

@@ -981,6 +981,11 @@ def run_times(run):
     return wall, ({part: value / total for part, value in parts.items()} if total else {})
 
 
+def run_flags(manifest):
+    """The flags a run had beyond the protocol's counts: the task's (`task_flags`), then `--extra-args`."""
+    return " ".join(f for f in (manifest.get("task_flags"), manifest.get("extra_args")) if f)
+
+
 def task_summary(env_id, seed_runs, zero):
     """Per seed and seed mean: episodes to TASK_THRESHOLDS (and D5_THRESHOLD), final and best success,
     wall time and its split, the flags it ran with; and the seeds that never left the zero-action level.
@@ -995,7 +1000,7 @@ def task_summary(env_id, seed_runs, zero):
         level = zero.get(seed)
         seeds[seed] = {"epochs": len(episodes), "reached": {t: episodes_to(success, episodes, t) for t in thresholds},
                        "final": float(success[0, -1]), "best": float(success.max()), "wall": wall, "split": split,
-                       "flags": manifest_of(run).get("extra_args") or "", "setup": run_setup("-", manifest_of(run)),
+                       "flags": run_flags(manifest_of(run)), "setup": run_setup("-", manifest_of(run)),
                        "zero": None if level is None else float(max(level)), "last": run["rows"][-1],
                        "stuck": level is not None and success.max() <= max(level) + ZERO_MARGIN}
     mean_seeds = [s for s, v in seeds.items() if v["epochs"] == n_full]

@@ -218,6 +218,13 @@ def test_fetchpush_runs_paths_and_commands_on_another_task(monkeypatch, tmp_path
         ROOT / "benchmarks/results/handmanipulateblockrotatez_epochs50/blocks1/gcqs_seed1"
     assert runs.work_dir(longer, "gcqs", 1) == runs.work_dir(hand, "gcqs", 1) == \
         tmp_path / "handmanipulateblockrotatez" / "blocks1" / "gcqs_seed1"
+    # gcqs on the Hand tasks draws 20 % of the subgoals (TASK_FLAGS), before any --extra-args; nowhere else
+    assert runs.command(hand, "gcqs", 1)[-4:] == ["--n-test-rollouts", "100", "--subgoal-fraction", "0.2"]
+    tagged = runs.settle(runs.Args(env_id="HandReach-v3", out=str(tmp_path), tag="b", extra_args="--beta 2"))
+    assert runs.command(tagged, "gcqs", 1)[-4:] == ["--subgoal-fraction", "0.2", "--beta", "2"]
+    assert "--subgoal-fraction" not in runs.command(hand, "ddpg_her", 1) + runs.command(args, "gcqs", 1) + \
+        runs.command(reach, "gcqs", 1) + runs.command(runs.settle(runs.Args(out="o")), "gcqs", 1)
+    assert runs.task_flags(hand, "gcqs") == ["--subgoal-fraction", "0.2"] and runs.task_flags(args, "gcqs") == []
     checkpoint = runs.work_dir(hand, "gcqs", 1) / "runs" / "r" / "checkpoint.pt"
     assert runs.resume_command(longer, "gcqs", checkpoint)[2:] == ["--resume", str(checkpoint), "--n-epochs", "50"]
     assert runs.episode_steps("HandManipulateBlockRotateZ-v1") == 100 and runs.episode_steps("FetchSlide-v4") == 50

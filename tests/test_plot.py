@@ -487,7 +487,7 @@ def test_mechanism_tables_of_the_old_and_new_default(tmp_path):
     assert "## F2, seed 4: missing (blocks1/gcqs-F2_seed4)" in new
 
 
-def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5), **logged):
+def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0, 0.5), task_flags=None, **logged):
     """A task run: per-epoch rollout / update / eval seconds (and `logged` columns) in progress.csv, a manifest."""
     write_run(folder, success, rollout_s=split[0], update_s=split[1], eval_s=split[2], **logged)
     manifest = {"machine": {"cpu": "AMD EPYC"}, "prior_dtype": "float32"}
@@ -495,6 +495,8 @@ def write_task_run(folder, success, wall=None, extra_args=None, split=(1.0, 3.0,
         manifest["wall_s"] = wall
     if extra_args is not None:
         manifest["extra_args"] = extra_args
+    if task_flags is not None:  # fetchpush_runs.py's TASK_FLAGS
+        manifest["task_flags"] = task_flags
     write_manifest(folder, **manifest)
 
 
@@ -507,7 +509,8 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     write_task_run(reach / "ddpg_her_seed2", [0.2, 0.7, 0.95, 1.0, 1.0])  # mean 0.2 0.6 0.925 1 1
     (root / "fetchreach" / "zero_action.json").write_text(json.dumps({"1": [0.0, 0.03], "2": [0.04, 0.02]}))
     rotate = root / "handmanipulateblockrotatez" / "blocks1"
-    write_task_run(rotate / "gcqs_seed1", [0.1, 0.4, 0.6], extra_args="--subgoal-fraction 0.2")
+    write_task_run(rotate / "gcqs_seed1", [0.1, 0.4, 0.6], task_flags="--subgoal-fraction 0.2",
+                   extra_args="--beta 2")
     write_task_run(rotate / "ddpg_her_seed1", [0.0, 0.2, 0.5])
     write_task_run(rotate / "ddpg_her_seed2", [0.01, 0.02, 0.04],  # never leaves zero actions' 0.01 + 0.05
                    critic_loss=0.002, mean_q=-31.5, abs_action=0.9871)
@@ -529,7 +532,7 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     assert "| to 0.9 | to 0.5 | final |" in md
     assert "D.5 (episodes to 0.5 test success, seed mean; the paper: GCQS the fewest): gcqs 3k (seeds 3k); " \
            "ddpg_her - (seeds 3k, -)." in md
-    assert "--subgoal-fraction 0.2" in md
+    assert "| 0.60 | 0.60 | - | 22% / 67% / 11% | --subgoal-fraction 0.2 --beta 2 | float32 / AMD EPYC |" in md
     assert "- ddpg_her seed 2 never leaves the zero-action level: best 0.04 against zero actions' 0.01 (+0.05) " \
            "in 3 epochs; epoch 3: critic_loss 0.002, mean_q -31.5, abs_action 0.987." in md
     assert "seed 1 never leaves" not in md
