@@ -71,7 +71,7 @@ TASKS = {"FetchReach-v4": 5, "FetchPush-v4": 20, "FetchPickAndPlace-v4": 20, "Fe
 COUNTS = ["--num-envs", "20", "--n-cycles", "50", "--n-batches", "40"]
 # flags a script's runs take on a task by this protocol (the manifest's `task_flags`): on the Hand tasks every
 # achieved goal differs, so Eq. (14) would run the target actor on B x (T+1) rows; 20 % of the subgoals
-# (the paper's D.1 finds GCQS robust to 20-100 %) make an update 5x cheaper there (docs/speed.md)
+# (the paper's D.1 finds GCQS robust to 20-100 %) mean 5x fewer rows and 2.3-3.2x faster updates (docs/speed.md)
 TASK_FLAGS = {("gcqs", "HandReach-v3"): ["--subgoal-fraction", "0.2"],
               ("gcqs", "HandManipulateBlockRotateZ-v1"): ["--subgoal-fraction", "0.2"]}
 
