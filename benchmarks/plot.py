@@ -30,7 +30,9 @@ the algorithm scripts write), and writes to `--out`:
   the zero-action level (`{task}/zero_action.json`, benchmarks/zero_action.py); the table gives per seed
   and seed mean the episodes to 0.3 / 0.45 / 0.6 / 0.9 (and to 0.5 on BlockRotateZ, the paper's D.5), the
   final and best success, the wall time and its split (rollout, update, evaluation), a verdict per task,
-  and names each seed that never leaves the zero-action level.
+  and names each seed that never leaves the zero-action level; an "At a glance" table has a row per task
+  (the README's). Runs continued past a task's epochs (`{task}_epochs{N}/`) get a section and a row of
+  their own, and the panel draws each seed's longest run.
 The histograms come from each run's TensorBoard events. Missing or partial runs are named (on
 stdout and in the table) and the rest is still drawn: a script's curves and table row use its
 complete runs, or, where it has none, its partial ones up to their common length.
@@ -955,16 +957,17 @@ ZERO_MARGIN = 0.05  # a seed whose best test success is within this of its zero-
 STUCK_COLUMNS = ("critic_loss", "mean_q", "abs_action", "log_std", "kl")  # shown for such a seed's last epoch
 
 
-def task_runs(results_root, env_id, ablations=None, default_reading="all"):
-    """{script: {seed: run}} of one task's one-block runs, `{results_root}/{task}/blocks1/{script}_seed*/`.
-    On FetchPush-v4 the gcqs runs are those of `default_reading` (READINGS; an ablation tag reads
-    `ablations`), so that the panel shows gcqs at the default the KL-floor runs settled."""
-    task = TASK_FOLDER(env_id)
+def task_runs(results_root, env_id, ablations=None, default_reading="all", folder=None):
+    """{script: {seed: run}} of one task's one-block runs, `{results_root}/{task}/blocks1/{script}_seed*/`
+    (`folder`: another folder under `results_root`, e.g. `{task}_epochs50`, the runs continued past the
+    task's epochs). On FetchPush-v4 the gcqs runs are those of `default_reading` (READINGS; an ablation
+    tag reads `ablations`), so that the panel shows gcqs at the default the KL-floor runs settled."""
+    task = folder or TASK_FOLDER(env_id)
     runs = load_results(Path(results_root) / task)
     found = {script: {seed: run for (protocol, name, seed), run in runs.items()
                       if protocol == SUBGOAL_PROTOCOL and name == script and run["rows"]}
              for script in TASK_SCRIPTS}
-    if env_id == "FetchPush-v4" and default_reading != "all":
+    if env_id == "FetchPush-v4" and default_reading != "all" and folder is None:
         where, names, _ = READINGS[default_reading]
         source = runs if where == "results" else (load_results(ablations) if ablations else {})
         found["gcqs"] = {seed: run for (protocol, name, seed), run in source.items()
@@ -1014,42 +1017,102 @@ def task_summary(env_id, seed_runs, zero):
     return summary
 
 
-def task_verdict(gcqs, ddpg):
-    """One line: gcqs ahead of, level with or behind ddpg_her, by the seed-mean episodes to the highest of
-    TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead)."""
+def verdict_facts(gcqs, ddpg):
+    """(kind, threshold, gcqs's episodes, ddpg_her's episodes) at the highest of TASK_THRESHOLDS that either
+    seed mean reaches; kind: "level", "ahead" / "behind" (both reach it), "ahead only" / "behind only" (one
+    does), "neither" (neither reaches the lowest), "none" (a script has no runs)."""
     if gcqs["curve"] is None or ddpg["curve"] is None:
-        return "no verdict yet: " + " and ".join(f"{name} has no runs" for name, s in
-                                                 (("gcqs", gcqs), ("ddpg_her", ddpg)) if s["curve"] is None)
+        return "none", None, None, None
     for thr in sorted(TASK_THRESHOLDS, reverse=True):
         a, b = gcqs["reached"].get(thr), ddpg["reached"].get(thr)
         if a is None and b is None:
             continue
         if a is not None and b is not None:
-            if a == b:
-                return f"level: both seed means reach {thr} at {a} episodes"
-            word = "ahead of" if a < b else "behind"
-            return (f"GCQS {word} DDPG+HER by {abs(b - a)} episodes to {thr} ({a} against {b}; "
-                    f"DDPG+HER/GCQS {b / a:.2f}x)")
-        if a is not None:
-            return (f"GCQS ahead: its seed mean reaches {thr} at {a} episodes, DDPG+HER's not in "
-                    f"{int(ddpg['curve'][0][-1])}")
+            return ("level" if a == b else "ahead" if a < b else "behind"), thr, a, b
+        return ("ahead only" if a is not None else "behind only"), thr, a, b
+    return "neither", min(TASK_THRESHOLDS), None, None
+
+
+def task_verdict(gcqs, ddpg):
+    """One line: gcqs ahead of, level with or behind ddpg_her, by the seed-mean episodes to the highest of
+    TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead)."""
+    kind, thr, a, b = verdict_facts(gcqs, ddpg)
+    if kind == "none":
+        return "no verdict yet: " + " and ".join(f"{name} has no runs" for name, s in
+                                                 (("gcqs", gcqs), ("ddpg_her", ddpg)) if s["curve"] is None)
+    if kind == "level":
+        return f"level: both seed means reach {thr} at {a} episodes"
+    if kind in ("ahead", "behind"):
+        word = "ahead of" if kind == "ahead" else "behind"
+        return (f"GCQS {word} DDPG+HER by {abs(b - a)} episodes to {thr} ({a} against {b}; "
+                f"DDPG+HER/GCQS {b / a:.2f}x)")
+    if kind == "ahead only":
+        return (f"GCQS ahead: its seed mean reaches {thr} at {a} episodes, DDPG+HER's not in "
+                f"{int(ddpg['curve'][0][-1])}")
+    if kind == "behind only":
         return (f"GCQS behind: DDPG+HER's seed mean reaches {thr} at {b} episodes, GCQS's not in "
                 f"{int(gcqs['curve'][0][-1])}")
-    return (f"neither seed mean reaches {min(TASK_THRESHOLDS)} (finals GCQS {gcqs['final']:.2f}, "
+    return (f"neither seed mean reaches {thr} (finals GCQS {gcqs['final']:.2f}, "
             f"DDPG+HER {ddpg['final']:.2f})")
+
+
+def short_verdict(gcqs, ddpg):
+    """task_verdict in a table cell: "GCQS ahead, 3k fewer episodes to 0.9 (1.23x)" and the like."""
+    kind, thr, a, b = verdict_facts(gcqs, ddpg)
+    if kind == "none":
+        return "no verdict yet"
+    if kind == "level":
+        return f"level, both {_episodes(a)} to {thr}"
+    if kind == "ahead":
+        return f"GCQS ahead, {_episodes(b - a)} fewer episodes to {thr} ({b / a:.2f}x)"
+    if kind == "behind":
+        return f"GCQS behind, {_episodes(a - b)} more episodes to {thr} ({b / a:.2f}x)"
+    if kind == "ahead only":
+        return f"GCQS ahead, {thr} at {_episodes(a)}, DDPG+HER not"
+    if kind == "behind only":
+        return f"GCQS behind, DDPG+HER {thr} at {_episodes(b)}, GCQS not"
+    return f"neither reaches {thr}"
+
+
+GLANCE_THRESHOLDS = (0.45, 0.9)
+
+
+def glance_row(label, summaries):
+    """One row of tasks.md's "At a glance" table (and the README's): the epochs, per script the seeds, the
+    seed mean's episodes to GLANCE_THRESHOLDS and its final success; the short verdict."""
+    epochs = sorted({summaries[script]["epochs"] for script in TASK_SCRIPTS if summaries[script]["seeds"]})
+    cells = [label, ", ".join(map(str, epochs)) or "-"]
+    for script in TASK_SCRIPTS:
+        summary = summaries[script]
+        if summary["curve"] is None:
+            cells += ["no runs yet", "-", "-"]
+            continue
+        cells += [seed_span(summary["mean_seeds"]).replace("s", ""),
+                  " / ".join(_episodes(summary["reached"].get(t)) for t in GLANCE_THRESHOLDS),
+                  f"{summary['final']:.2f}"]
+    return "| " + " | ".join(cells + [short_verdict(summaries["gcqs"], summaries["ddpg_her"])]) + " |"
+
+
+def glance_table(rows):
+    """The "At a glance" table of `glance_row` rows."""
+    reach = " / ".join(map(str, GLANCE_THRESHOLDS))
+    head = ("| task | epochs | " + " | ".join(f"{s} seeds | {s} to {reach} | {s} final" for s in TASK_SCRIPTS)
+            + " | verdict |")
+    return [head, "|" + "---|" * (3 + 3 * len(TASK_SCRIPTS))] + rows
 
 
 def _episodes(value):
     return "-" if value is None else f"{value / 1000:g}k"
 
 
-def task_table(env_id, summaries):
-    """The markdown of one task: a row per script and seed and per seed mean, the verdict, the D.5
-    reading where it applies, and the seeds that never left the zero-action level."""
+def task_table(env_id, summaries, title=None):
+    """The markdown of one task (under `title`, by default the env id): a row per script and seed and per
+    seed mean, the verdict, the D.5 reading where it applies, and the seeds that never left the
+    zero-action level."""
     thresholds = TASK_THRESHOLDS + ((D5_THRESHOLD,) if env_id == D5_TASK else ())
     head = ("| script | seed | epochs | " + " | ".join(f"to {t}" for t in thresholds)
             + " | final | best | wall h | rollout / update / eval | flags | prior dtype / CPU |")
-    lines = [f"## {env_id}", "", head, "|" + "---|" * (len(thresholds) + 9)]
+    lines = [f"## {title or env_id}", "", head, "|" + "---|" * (len(thresholds) + 9)]
     for script in TASK_SCRIPTS:
         summary = summaries[script]
         if not summary["seeds"]:
@@ -1089,6 +1152,20 @@ def task_table(env_id, summaries):
     return "\n".join(lines) + "\n"
 
 
+def read_zero_action(folder):
+    """{seed: [zero-action success per epoch]} of `folder/zero_action.json` ({} if there is none)."""
+    path = Path(folder) / "zero_action.json"
+    return {int(k): v for k, v in json.loads(path.read_text()).items()} if path.exists() else {}
+
+
+def continuations(results_root, env_id):
+    """[(N, folder)] of `{results_root}/{task}_epochs{N}/`, the task's runs continued to N epochs, by N."""
+    task = TASK_FOLDER(env_id)
+    found = [(int(m.group(1)), path) for path in Path(results_root).glob(f"{task}_epochs*")
+             if path.is_dir() and (m := re.fullmatch(re.escape(task) + r"_epochs(\d+)", path.name))]
+    return sorted(found)
+
+
 def plot_tasks(results_root, out, ablations=None, default_reading="all"):
     """tasks.png (a panel per task of TASK_FOLDER's tasks: success against episodes, each seed and the seed
     mean of both scripts, the zero-action level) and tasks.md (task_table per task). Returns
@@ -1098,26 +1175,44 @@ def plot_tasks(results_root, out, ablations=None, default_reading="all"):
     cols = 3
     fig, axes = plt.subplots(-(-len(names) // cols), cols, figsize=(5.2 * cols, 4.2 * -(-len(names) // cols)),
                              squeeze=False)
+    glance = []
     for ax, env_id in zip(axes.flat, names):
         found = task_runs(results_root, env_id, ablations, default_reading)
-        path = Path(results_root) / TASK_FOLDER(env_id) / "zero_action.json"
-        zero = {int(k): v for k, v in json.loads(path.read_text()).items()} if path.exists() else {}
+        zero = read_zero_action(Path(results_root) / TASK_FOLDER(env_id))
         summaries[env_id] = {script: task_summary(env_id, found[script], zero) for script in TASK_SCRIPTS}
         texts.append(task_table(env_id, summaries[env_id]))
+        glance.append(glance_row(env_id, summaries[env_id]))
+        drawn = {script: dict(found[script]) for script in TASK_SCRIPTS}
+        for n_epochs, folder in continuations(results_root, env_id):  # e.g. handreach_epochs50/
+            runs_c = task_runs(results_root, env_id, folder=folder.name)
+            if not any(runs_c.values()):
+                continue
+            zero_c = read_zero_action(folder) or zero
+            key = f"{env_id}, {n_epochs} epochs"
+            summaries[key] = {script: task_summary(env_id, runs_c[script], zero_c) for script in TASK_SCRIPTS}
+            texts.append(task_table(env_id, summaries[key], title=f"{env_id}, continued to {n_epochs} epochs "
+                                                                  f"(`{folder.name}/`)"))
+            glance.append(glance_row(f"{env_id}, continued", summaries[key]))
+            for script in TASK_SCRIPTS:  # the panel draws each seed's longest run
+                drawn[script].update({seed: run for seed, run in runs_c[script].items()
+                                      if len(run["rows"]) > len(drawn[script].get(seed, {"rows": []})["rows"])})
+            zero = max(zero, zero_c, key=lambda z: min(map(len, z.values()), default=0))  # the longer level drawn
         handles, seeds_drawn = [], set()
         for script in TASK_SCRIPTS:
-            summary = summaries[env_id][script]
-            for seed in summary["seeds"]:
+            for seed, run in sorted(drawn[script].items()):
                 marker, ls, _ = SEED_STYLES[(seed - 1) % len(SEED_STYLES)]
-                rows = found[script][seed]["rows"]
-                ax.plot([r["episodes"] for r in rows], [r["success_rate"] for r in rows], color=COLORS[script],
-                        marker=marker, ls=ls, ms=3, lw=0.9, alpha=0.55)
+                ax.plot([r["episodes"] for r in run["rows"]], [r["success_rate"] for r in run["rows"]],
+                        color=COLORS[script], marker=marker, ls=ls, ms=3, lw=0.9, alpha=0.55)
                 seeds_drawn.add(seed)
-            if summary["curve"] is not None:
-                episodes, mean = summary["curve"]
-                ax.plot(episodes, mean, color=COLORS[script], lw=2.8)
-                handles.append(Line2D([], [], color=COLORS[script], lw=2.8,
-                                      label=f"{script}, mean of {len(summary['mean_seeds'])} seed(s)"))
+            base = summaries[env_id][script]
+            longer = task_summary(env_id, drawn[script], zero)  # the mean over the longest runs, where continued
+            for summary in [base] + ([longer] if longer["epochs"] > base["epochs"] else []):
+                if summary["curve"] is not None:
+                    episodes, mean = summary["curve"]
+                    ax.plot(episodes, mean, color=COLORS[script], lw=2.8 if summary is base else 1.8)
+                    handles.append(Line2D([], [], color=COLORS[script], lw=2.8 if summary is base else 1.8,
+                                          label=f"{script}, mean of {seed_span(summary['mean_seeds'])}"
+                                                f" ({summary['epochs']} epochs)"))
         if zero:
             n = min(len(v) for v in zero.values())
             level = np.mean([v[:n] for v in zero.values()], axis=0)
@@ -1130,7 +1225,8 @@ def plot_tasks(results_root, out, ablations=None, default_reading="all"):
             ax.text(0.5, 0.5, "no runs yet", transform=ax.transAxes, ha="center", va="center", fontsize=11)
         flags = {v["flags"] for v in summaries[env_id]["gcqs"]["seeds"].values()}
         ax.set_title(env_id + (f"\ngcqs {flags.pop()}" if len(flags) == 1 and "" not in flags else ""), fontsize=9)
-        ax.set(xlabel="episodes", ylabel="test success", ylim=(-0.02, 1.02), xlim=(0, TASKS[env_id] * 1000 + 500))
+        epochs = max([TASKS[env_id]] + [len(run["rows"]) for runs in drawn.values() for run in runs.values()])
+        ax.set(xlabel="episodes", ylabel="test success", ylim=(-0.02, 1.02), xlim=(0, epochs * 1000 + 500))
         ax.grid(alpha=0.3)
         if handles:
             ax.legend(handles=handles, fontsize=6.5, loc="upper left")
@@ -1144,8 +1240,11 @@ def plot_tasks(results_root, out, ablations=None, default_reading="all"):
             "Episodes to a level: the first epoch whose success reaches it (-: not reached); the seed mean is "
             "over the seeds with the most epochs. Wall time from the manifest; its split is of the summed "
             "per-epoch rollout, update and evaluation times. Drawn by "
-            "`python benchmarks/plot.py --tasks` from benchmarks/results/{task}/blocks1/.\n\n"
-            + "\n".join(texts))
+            "`python benchmarks/plot.py --tasks` from benchmarks/results/{task}/blocks1/ (and "
+            "{task}_epochs{N}/, runs continued to N epochs; a panel draws a script's longest runs).\n\n"
+            "## At a glance\n\nSeed-mean episodes to " + " and ".join(map(str, GLANCE_THRESHOLDS))
+            + " (-: not reached) and final test success; the verdict as in each task's section.\n\n"
+            + "\n".join(glance_table(glance)) + "\n\n" + "\n".join(texts))
     (Path(out) / "tasks.md").write_text(text)
     return summaries, text
 

@@ -517,6 +517,10 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     (root / "handmanipulateblockrotatez" / "zero_action.json").write_text(json.dumps({"1": [0.01], "2": [0.0, 0.01]}))
     slide = root / "fetchslide" / "blocks1"
     write_task_run(slide / "ddpg_her_seed1", [0.0, 0.1])
+    # ddpg_her's BlockRotateZ seed 1 continued: its own section and glance row, the 3-epoch result kept
+    write_task_run(root / "handmanipulateblockrotatez_epochs5" / "blocks1" / "ddpg_her_seed1",
+                   [0.0, 0.2, 0.5, 0.7, 0.92])
+    (root / "handmanipulateblockrotatez_epochs5x").mkdir()  # not a continuation folder: ignored
     out = tmp_path / "fig"
     plot.main(plot.Args(tasks=True, tasks_results=str(root), out=str(out), ablations=None))
     assert (out / "tasks.png").stat().st_size > 10000
@@ -541,6 +545,19 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     assert "Verdict: no verdict yet: gcqs has no runs." in md  # FetchSlide
     assert "| gcqs | no runs yet |" in md
     assert "Verdict: no verdict yet: gcqs has no runs and ddpg_her has no runs." in md
+    # the glance table: seeds, seed-mean episodes to 0.45 / 0.9, final, the short verdict
+    assert "| FetchReach-v4 | 5 | 1, 2 | 2k / 2k | 1.00 | 1, 2 | 2k / 3k | 1.00 | " \
+           "GCQS ahead, 1k fewer episodes to 0.9 (1.50x) |" in md
+    assert "| HandManipulateBlockRotateZ-v1 | 3 | 1 | 3k / - | 0.60 | 1, 2 | - / - | 0.27 | " \
+           "GCQS ahead, 0.6 at 3k, DDPG+HER not |" in md
+    assert "| FetchSlide-v4 | 2 | no runs yet | - | - | 1 | - / - | 0.10 | no verdict yet |" in md
+    assert "| HandManipulateBlockRotateZ-v1, continued | 5 | no runs yet | - | - | 1 | 3k / 5k | 0.92 | " \
+           "no verdict yet |" in md
+    assert "## HandManipulateBlockRotateZ-v1, continued to 5 epochs (`handmanipulateblockrotatez_epochs5/`)" in md
+    assert "| ddpg_her | 1 | 5 | 3k | 3k | 4k | 5k | 3k | 0.92 | 0.92 |" in md  # to 0.5 at 3k (D.5 column)
+    assert "| ddpg_her | 1 | 3 | 3k | 3k | - | - | 3k | 0.50 | 0.50 |" in md  # the 20-epoch-style result stays
+    assert md.count(", continued to ") == 1  # the epochs5x folder is no continuation
+    assert "| FetchPush-v4 | - | no runs yet | - | - | no runs yet | - | - | no verdict yet |" in md
 
 
 def test_task_verdict_level_behind_and_neither():
@@ -558,6 +575,12 @@ def test_task_verdict_level_behind_and_neither():
         "GCQS behind DDPG+HER by 1000 episodes to 0.6 (3000 against 2000; DDPG+HER/GCQS 0.67x)"
     assert plot.task_verdict(summary([0.0, 0.1]), summary([0.05, 0.2])) == \
         "neither seed mean reaches 0.3 (finals GCQS 0.10, DDPG+HER 0.20)"
+    assert plot.short_verdict(summary([0.1, 0.95]), summary([0.2, 0.91])) == "level, both 2k to 0.9"
+    assert plot.short_verdict(summary([0.1, 0.2, 0.7]), summary([0.3, 0.65, 0.95])) == \
+        "GCQS behind, DDPG+HER 0.9 at 3k, GCQS not"
+    assert plot.short_verdict(summary([0.1, 0.2, 0.65]), summary([0.3, 0.6, 0.7])) == \
+        "GCQS behind, 1k more episodes to 0.6 (0.67x)"
+    assert plot.short_verdict(summary([0.0, 0.1]), summary([0.05, 0.2])) == "neither reaches 0.3"
 
 
 def test_tasks_fetchpush_panel_takes_the_default_reading(tmp_path):
