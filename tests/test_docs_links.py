@@ -1,4 +1,5 @@
-"""README.md and docs/*.md: every relative link and image resolves, and the README stays short."""
+"""README.md and docs/*.md: every relative link and image resolves, the README stays short and its
+per-task results table is the committed one."""
 import re
 from pathlib import Path
 
@@ -56,3 +57,32 @@ def test_readme_is_short():
 
 def test_readme_names_the_test_command():
     assert TEST_COMMAND in README.read_text(encoding="utf-8"), f"README.md does not mention `{TEST_COMMAND}`"
+
+
+def glance_rows(text):
+    """The table rows under the "At a glance" table's head (`| task | epochs | ...`)."""
+    lines = text.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("| task | epochs |")), None)
+    if start is None:
+        return []
+    rows = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append(line)
+    return rows
+
+
+def test_readme_glance_table_is_the_committed_one():
+    """The README's per-task table is tasks.md's (benchmarks/plot.py --tasks, from the committed results)."""
+    tasks = glance_rows((ROOT / "benchmarks" / "figures" / "tasks.md").read_text(encoding="utf-8"))
+    readme = glance_rows(README.read_text(encoding="utf-8"))
+    assert len(tasks) >= 8, "benchmarks/figures/tasks.md has no \"At a glance\" table: run benchmarks/plot.py --tasks"
+    assert readme == tasks, ("README.md's \"Results at a glance\" table differs from benchmarks/figures/tasks.md's: "
+                             "copy the rows from there")
+
+
+def test_glance_rows_stop_at_the_table_end():
+    text = "x\n| task | epochs | a |\n|---|---|---|\n| T | 5 | 1 |\n\n| other |\n"
+    assert glance_rows(text) == ["| task | epochs | a |", "|---|---|---|", "| T | 5 | 1 |"]
+    assert glance_rows("no table\n") == []
