@@ -976,9 +976,16 @@ def task_runs(results_root, env_id, ablations=None, default_reading="all", folde
 
 
 def run_times(run):
-    """(wall seconds, {rollout, update, eval: share of the summed per-epoch times}) of a run."""
+    """(wall seconds, {rollout, update, eval: share of the summed per-epoch times}) of a run. A manifest's
+    `paused` ({epoch: seconds}, the SIGSTOP pauses of a run while a test suite had the cores) is taken out:
+    its seconds from the wall time, its epochs from the split (the pause sits in one of their parts)."""
     rows = run["rows"]
-    wall = manifest_of(run).get("wall_s") or rows[-1].get("wall_s")
+    manifest = manifest_of(run)
+    paused = {int(epoch): seconds for epoch, seconds in (manifest.get("paused") or {}).items()}
+    wall = manifest.get("wall_s") or rows[-1].get("wall_s")
+    if wall is not None:
+        wall -= sum(paused.values())
+    rows = [row for i, row in enumerate(rows, 1) if int(row.get("epoch", i)) not in paused] or rows
     parts = {part: sum(row.get(f"{part}_s", 0.0) for row in rows) for part in ("rollout", "update", "eval")}
     total = sum(parts.values())
     return wall, ({part: value / total for part, value in parts.items()} if total else {})
@@ -1238,8 +1245,9 @@ def plot_tasks(results_root, out, ablations=None, default_reading="all"):
     text = ("# GCQS against DDPG+HER on the paper's Fetch and Hand tasks (Fig. 5)\n\n"
             "One-block protocol (batch 1024, 1000 episodes and 2000 updates per epoch, one torch thread per run). "
             "Episodes to a level: the first epoch whose success reaches it (-: not reached); the seed mean is "
-            "over the seeds with the most epochs. Wall time from the manifest; its split is of the summed "
-            "per-epoch rollout, update and evaluation times. Drawn by "
+            "over the seeds with the most epochs. Wall time from the manifest, less the pauses its `paused` "
+            "names (a run stopped while a test suite had the cores); its split is of the summed per-epoch "
+            "rollout, update and evaluation times, the paused epochs left out. Drawn by "
             "`python benchmarks/plot.py --tasks` from benchmarks/results/{task}/blocks1/ (and "
             "{task}_epochs{N}/, runs continued to N epochs; a panel draws a script's longest runs).\n\n"
             "## At a glance\n\nSeed-mean episodes to " + " and ".join(map(str, GLANCE_THRESHOLDS))

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from torch.utils.tensorboard import SummaryWriter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -597,3 +598,16 @@ def test_tasks_fetchpush_panel_takes_the_default_reading(tmp_path):
     assert summaries["FetchPush-v4"]["gcqs"]["final"] == 0.95
     assert "--prior-eps 1e-16 --prior-min-log-std -0.5" in md
     assert summaries["FetchPush-v4"]["ddpg_her"]["final"] == 0.3
+
+
+def test_run_times_take_the_named_pauses_out(tmp_path):
+    rows = [{"epoch": 1, "rollout_s": 10.0, "update_s": 30.0, "eval_s": 10.0},
+            {"epoch": 2, "rollout_s": 10.0, "update_s": 30.0, "eval_s": 610.0},  # a 600 s pause in evaluation
+            {"epoch": 3, "rollout_s": 10.0, "update_s": 30.0, "eval_s": 10.0}]
+    (tmp_path / "manifest.json").write_text(json.dumps({"wall_s": 750.0}))
+    wall, split = plot.run_times({"dir": tmp_path, "rows": rows})
+    assert wall == 750.0 and split["eval"] == pytest.approx(630 / 750)
+    (tmp_path / "manifest.json").write_text(json.dumps({"wall_s": 750.0, "paused": {"2": 600.0}}))
+    wall, split = plot.run_times({"dir": tmp_path, "rows": rows})
+    assert wall == 150.0
+    assert split == pytest.approx({"rollout": 0.2, "update": 0.6, "eval": 0.2})
