@@ -1040,10 +1040,42 @@ def verdict_facts(gcqs, ddpg):
     return "neither", min(TASK_THRESHOLDS), None, None
 
 
+def seed_episodes(summary, thr):
+    """Each seed's episodes to `thr` (None: not reached), over the seeds of the seed mean."""
+    seeds = summary.get("seeds", {})
+    return [seeds[s]["reached"].get(thr) for s in summary.get("mean_seeds", [])]
+
+
+def seed_pairs(gcqs, ddpg, thr, kind):
+    """(k, n): in k of the n pairs of a gcqs seed and a ddpg_her seed, the script the verdict puts ahead
+    reaches `thr` in strictly fewer episodes (a seed that never reaches it counts as past the end; two
+    that never do are level). None when either script has no seed-mean seeds."""
+    a, b = seed_episodes(gcqs, thr), seed_episodes(ddpg, thr)
+    if not a or not b:
+        return None
+    a, b = [np.inf if x is None else x for x in a], [np.inf if x is None else x for x in b]
+    ahead = kind.startswith("ahead")
+    return sum((x < y) if ahead else (y < x) for x in a for y in b), len(a) * len(b)
+
+
 def task_verdict(gcqs, ddpg):
     """One line: gcqs ahead of, level with or behind ddpg_her, by the seed-mean episodes to the highest of
-    TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead)."""
+    TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead), then each seed's
+    episodes to it and in how many seed pairs the one ahead is sooner: two seed means apart can hide seeds
+    that are not."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
+    line = _task_verdict(kind, thr, a, b, gcqs, ddpg)
+    pairs = seed_pairs(gcqs, ddpg, thr, kind) if kind in ("ahead", "behind", "ahead only", "behind only") else None
+    if pairs:
+        per_seed = {name: ", ".join("-" if x is None else str(x) for x in seed_episodes(s, thr))
+                    for name, s in (("GCQS", gcqs), ("DDPG+HER", ddpg))}
+        leader = "GCQS" if kind.startswith("ahead") else "DDPG+HER"
+        line += (f"; per seed, episodes to {thr}: GCQS {per_seed['GCQS']}, DDPG+HER {per_seed['DDPG+HER']} "
+                 f"({leader} sooner in {pairs[0]} of {pairs[1]} seed pairs)")
+    return line
+
+
+def _task_verdict(kind, thr, a, b, gcqs, ddpg):
     if kind == "none":
         return "no verdict yet: " + " and ".join(f"{name} has no runs" for name, s in
                                                  (("gcqs", gcqs), ("ddpg_her", ddpg)) if s["curve"] is None)
@@ -1064,8 +1096,17 @@ def task_verdict(gcqs, ddpg):
 
 
 def short_verdict(gcqs, ddpg):
-    """task_verdict in a table cell: "GCQS ahead, 3k fewer episodes to 0.9 (1.23x)" and the like."""
+    """task_verdict in a table cell: "GCQS ahead, 3k fewer episodes to 0.9 (1.23x), sooner in 24 of 25
+    seed pairs" and the like."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
+    cell = _short_verdict(kind, thr, a, b)
+    pairs = seed_pairs(gcqs, ddpg, thr, kind) if kind in ("ahead", "behind", "ahead only", "behind only") else None
+    if pairs:
+        cell += f", sooner in {pairs[0]} of {pairs[1]} seed pairs"
+    return cell
+
+
+def _short_verdict(kind, thr, a, b):
     if kind == "none":
         return "no verdict yet"
     if kind == "level":

@@ -532,7 +532,9 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
     # the seed means: gcqs 0.4 0.905 -> 0.3 at 1k, 0.45 0.6 0.9 at 2k; ddpg_her 0.2 0.6 0.925 -> 2k 2k 2k 3k
     assert "| gcqs | mean of 1, 2 | 5 | 1k | 2k | 2k | 2k | 1.00 | 1.00 | 1.50 |" in md
     assert "| ddpg_her | mean of 1, 2 | 5 | 2k | 2k | 2k | 3k | 1.00 | 1.00 |" in md
-    assert "Verdict: GCQS ahead of DDPG+HER by 1000 episodes to 0.9 (2000 against 3000; DDPG+HER/GCQS 1.50x)." in md
+    # per seed to 0.9: gcqs 2k, 3k; ddpg_her 3k, 3k: gcqs's seed 2 is level with both ddpg_her seeds
+    assert "Verdict: GCQS ahead of DDPG+HER by 1000 episodes to 0.9 (2000 against 3000; DDPG+HER/GCQS 1.50x); " \
+           "per seed, episodes to 0.9: GCQS 2000, 3000, DDPG+HER 3000, 3000 (GCQS sooner in 2 of 4 seed pairs)." in md
     # BlockRotateZ: the D.5 column and line, the flags, and the seed that stays at the zero-action level
     assert "| to 0.9 | to 0.5 | final |" in md
     assert "D.5 (episodes to 0.5 test success, seed mean; the paper: GCQS the fewest): gcqs 3k (seeds 3k); " \
@@ -542,15 +544,16 @@ def test_tasks_figure_tables_verdicts_and_zero_action_seeds(tmp_path):
            "in 3 epochs; epoch 3: critic_loss 0.002, mean_q -31.5, abs_action 0.987." in md
     assert "seed 1 never leaves" not in md
     # ddpg_her's seed mean (seeds 1, 2: 0.005 0.11 0.27) reaches no level, gcqs's 0.3 at 2k
-    assert "Verdict: GCQS ahead: its seed mean reaches 0.6 at 3000 episodes, DDPG+HER's not in 3000." in md
+    assert "Verdict: GCQS ahead: its seed mean reaches 0.6 at 3000 episodes, DDPG+HER's not in 3000; per seed, " \
+           "episodes to 0.6: GCQS 3000, DDPG+HER -, - (GCQS sooner in 2 of 2 seed pairs)." in md
     assert "Verdict: no verdict yet: gcqs has no runs." in md  # FetchSlide
     assert "| gcqs | no runs yet |" in md
     assert "Verdict: no verdict yet: gcqs has no runs and ddpg_her has no runs." in md
     # the glance table: seeds, seed-mean episodes to 0.45 / 0.9, final, the short verdict
     assert "| FetchReach-v4 | 5 | 1, 2 | 2k / 2k | 1.00 | 1, 2 | 2k / 3k | 1.00 | " \
-           "GCQS ahead, 1k fewer episodes to 0.9 (1.50x) |" in md
+           "GCQS ahead, 1k fewer episodes to 0.9 (1.50x), sooner in 2 of 4 seed pairs |" in md
     assert "| HandManipulateBlockRotateZ-v1 | 3 | 1 | 3k / - | 0.60 | 1, 2 | - / - | 0.27 | " \
-           "GCQS ahead, 0.6 at 3k, DDPG+HER not |" in md
+           "GCQS ahead, 0.6 at 3k, DDPG+HER not, sooner in 2 of 2 seed pairs |" in md
     assert "| FetchSlide-v4 | 2 | no runs yet | - | - | 1 | - / - | 0.10 | no verdict yet |" in md
     assert "| HandManipulateBlockRotateZ-v1, continued | 5 | no runs yet | - | - | 1 | 3k / 5k | 0.92 | " \
            "no verdict yet |" in md
@@ -582,6 +585,32 @@ def test_task_verdict_level_behind_and_neither():
     assert plot.short_verdict(summary([0.1, 0.2, 0.65]), summary([0.3, 0.6, 0.7])) == \
         "GCQS behind, 1k more episodes to 0.6 (0.67x)"
     assert plot.short_verdict(summary([0.0, 0.1]), summary([0.05, 0.2])) == "neither reaches 0.3"
+
+
+def test_verdict_counts_the_seed_pairs_behind_a_seed_mean_gap():
+    def summary(curves):
+        success = np.array(curves)
+        episodes = np.arange(1, success.shape[1] + 1) * 1000
+        seeds = {s + 1: {"reached": {t: plot.episodes_to(success[s:s + 1], episodes, t)
+                                     for t in plot.TASK_THRESHOLDS}} for s in range(len(curves))}
+        return {"curve": (episodes, success.mean(0)), "final": float(success.mean(0)[-1]),
+                "reached": {t: plot.episodes_to(success, episodes, t) for t in plot.TASK_THRESHOLDS},
+                "seeds": seeds, "mean_seeds": sorted(seeds)}
+
+    # GCQS seeds reach 0.9 at 2k and 3k (mean at 3k), DDPG+HER's at 3k and never (mean never)
+    gcqs = summary([[0.5, 0.95, 0.95, 0.95], [0.5, 0.6, 0.95, 0.95]])
+    ddpg = summary([[0.5, 0.6, 0.95, 0.95], [0.5, 0.6, 0.6, 0.6]])
+    assert plot.seed_pairs(gcqs, ddpg, 0.9, "ahead only") == (3, 4)  # 2k<3k, 2k<never, 3k<never; 3k=3k
+    assert plot.short_verdict(gcqs, ddpg) == "GCQS ahead, 0.9 at 3k, DDPG+HER not, sooner in 3 of 4 seed pairs"
+    assert plot.task_verdict(gcqs, ddpg).endswith(
+        "; per seed, episodes to 0.9: GCQS 2000, 3000, DDPG+HER 3000, - (GCQS sooner in 3 of 4 seed pairs)")
+    # the other way round the leader is DDPG+HER, and the pairs count its seeds
+    assert plot.seed_pairs(ddpg, gcqs, 0.9, "behind only") == (3, 4)
+    assert plot.short_verdict(ddpg, gcqs) == "GCQS behind, DDPG+HER 0.9 at 3k, GCQS not, sooner in 3 of 4 seed pairs"
+    # a level verdict counts no pairs; two seeds that never reach a threshold are level, not sooner
+    assert plot.short_verdict(gcqs, gcqs) == "level, both 3k to 0.9"
+    never = summary([[0.1, 0.2, 0.5, 0.5]])
+    assert plot.seed_pairs(never, never, 0.9, "ahead") == (0, 1)
 
 
 def test_tasks_fetchpush_panel_takes_the_default_reading(tmp_path):
