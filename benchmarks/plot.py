@@ -1049,9 +1049,10 @@ def seed_episodes(summary, thr):
 def seed_pairs(gcqs, ddpg, thr, kind):
     """(k, n): in k of the n pairs of a gcqs seed and a ddpg_her seed, the script the verdict puts ahead
     reaches `thr` in strictly fewer episodes (a seed that never reaches it counts as past the end; two
-    that never do are level). None when either script has no seed-mean seeds."""
+    that never do are level). None for a verdict that puts neither ahead, or when either script has no
+    seed-mean seeds."""
     a, b = seed_episodes(gcqs, thr), seed_episodes(ddpg, thr)
-    if not a or not b:
+    if kind not in ("ahead", "behind", "ahead only", "behind only") or not a or not b:
         return None
     a, b = [np.inf if x is None else x for x in a], [np.inf if x is None else x for x in b]
     ahead = kind.startswith("ahead")
@@ -1065,7 +1066,7 @@ def task_verdict(gcqs, ddpg):
     that are not."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
     line = _task_verdict(kind, thr, a, b, gcqs, ddpg)
-    pairs = seed_pairs(gcqs, ddpg, thr, kind) if kind in ("ahead", "behind", "ahead only", "behind only") else None
+    pairs = seed_pairs(gcqs, ddpg, thr, kind)
     if pairs:
         per_seed = {name: ", ".join("-" if x is None else str(x) for x in seed_episodes(s, thr))
                     for name, s in (("GCQS", gcqs), ("DDPG+HER", ddpg))}
@@ -1100,7 +1101,7 @@ def short_verdict(gcqs, ddpg):
     seed pairs" and the like."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
     cell = _short_verdict(kind, thr, a, b)
-    pairs = seed_pairs(gcqs, ddpg, thr, kind) if kind in ("ahead", "behind", "ahead only", "behind only") else None
+    pairs = seed_pairs(gcqs, ddpg, thr, kind)
     if pairs:
         cell += f", sooner in {pairs[0]} of {pairs[1]} seed pairs"
     return cell

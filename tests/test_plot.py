@@ -609,6 +609,7 @@ def test_verdict_counts_the_seed_pairs_behind_a_seed_mean_gap():
     assert plot.short_verdict(ddpg, gcqs) == "GCQS behind, DDPG+HER 0.9 at 3k, GCQS not, sooner in 3 of 4 seed pairs"
     # a level verdict counts no pairs; two seeds that never reach a threshold are level, not sooner
     assert plot.short_verdict(gcqs, gcqs) == "level, both 3k to 0.9"
+    assert plot.seed_pairs(gcqs, gcqs, 0.9, "level") is None
     never = summary([[0.1, 0.2, 0.5, 0.5]])
     assert plot.seed_pairs(never, never, 0.9, "ahead") == (0, 1)
 
