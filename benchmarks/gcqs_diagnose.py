@@ -1,8 +1,9 @@
-"""What drives the GCQS policy on a stored FetchPush buffer (a diagnosis, not a test). Docs: README.md, "Results".
+"""What drives the GCQS policy on a stored buffer of a Fetch or Hand task (a diagnosis, not a test). Docs: README.md, "Results".
 
 Reads a `checkpoint.pt` of `gcqs.py` (or of `ddpg_her.py`, for comparison) and, on a minibatch drawn
 from its own replay buffer the way training draws it, reports:
-- the policy at relabelled goals g' and at desired goals g: mean log-std, |tanh(mu)|;
+- the policy at relabelled goals g' and at desired goals g: mean log-std, |tanh(mu)|, and for gcqs
+  min_k Q_k at its mean action tanh(mu) and at the zero action;
 - for gcqs, the two forces on mu in Algorithm 1's step 2 (Eq. 15) at the desired goal, per sample
   and action dimension: the gradient of beta * KL (to the subgoal prior of Eq. 14) and of -Q; and
   how far mu(s, g) sits from the prior's components, in units of the prior's sigma (the KL and the
@@ -25,8 +26,14 @@ from its own replay buffer the way training draws it, reports:
   descent direction of -Q;
 - the share of stored episodes in which the object moved (achieved goal at T vs 0 by more than
   `--moved-tol`), overall, in the first and in the last 1000 episodes.
+The gripper and object figures need FetchPush's observation (FetchPush, FetchSlide, FetchPickAndPlace).
+On the other tasks (FetchReach, HandReach, the HandManipulate tasks) they give way to goal distances in
+the task's own measure (metres; on the HandManipulate tasks also the rotation in radians): how far the
+stored episodes' achieved goal travels, and with `--test-episodes`, the test episodes' distance to the
+desired goal at the start, at the end and at its closest, beside the same test goals under zero actions.
 
 python benchmarks/gcqs_diagnose.py runs/FetchPush-v4__gcqs__1__.../checkpoint.pt --out diag.json
+python benchmarks/gcqs_diagnose.py runs/HandReach-v3__gcqs__1__.../checkpoint.pt --test-episodes 100
 """
 import json
 import sys
@@ -93,22 +100,50 @@ def bins_of(values, success, edges):
     return out
 
 
-def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
-    """Deterministic test episodes (`module.rollout` without exploration), their success split by
-    push distance and by the gripper's start distance to the object, and what the failures did."""
+def object_task(env_id):
+    """FetchPush, FetchSlide, FetchPickAndPlace: obs[:3] gripper, obs[3:6] object, obs[6:9] object - gripper."""
+    return env_id.split("-")[0] in ("FetchPush", "FetchSlide", "FetchPickAndPlace")
+
+
+def goal_distances(env, goal_a, goal_b):
+    """The task's own distances between goals (..., goal_dim) -> name: (...): position and rotation
+    (radians) on the HandManipulate tasks, one Euclidean norm on Fetch and HandReach (its 15 numbers:
+    five fingertips). Each name comes with the threshold below which the task counts success."""
+    task = env.unwrapped
+    if hasattr(task, "_goal_distance"):  # HandManipulate*: (pos, quat) goals
+        position, rotation = task._goal_distance(goal_a, goal_b)
+        return {"position": (position, task.distance_threshold), "rotation": (rotation, task.rotation_threshold)}
+    return {"distance": (np.linalg.norm(goal_a - goal_b, axis=-1), task.distance_threshold)}
+
+
+def test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero=False):
+    """`args.test_episodes` deterministic test episodes (`module.rollout` without exploration) on the
+    scripts' test stream, or with `zero` the same test goals under zero actions. Returns the episodes
+    concatenated (obs, ag, g: (n, T+1 or T, dim)) and success (n,)."""
     run = module.Args(**run_args)
     envs = module.make_vec_env(module.resolve_env_id(run.env_id), 20, run.seed, 1)
     T = envs.envs[0].spec.max_episode_steps
     rng = np.random.default_rng(args.seed)
-    success, start, end, goal, gripper = [], [], [], [], []
+    if zero:  # an actor whose mean action is 0 everywhere: tanh(0) = 0
+        actor = module.Actor(obs_norm.size, goal_norm.size, envs.single_action_space.shape[0], run.hidden_dim)
+        for p in actor.parameters():
+            torch.nn.init.zeros_(p)
+    parts, success = [], []
     for _ in range(-(-args.test_episodes // 20)):
         episodes, s, _ = module.rollout(envs, T, actor, obs_norm, goal_norm, run, rng, torch.device("cpu"), False)
-        success.append(s), start.append(episodes["ag"][:, 0]), end.append(episodes["ag"][:, -1])
-        goal.append(episodes["g"][:, 0]), gripper.append(episodes["obs"][:, :, :3])  # grip_pos: obs[:3]
+        parts.append(episodes), success.append(s)
     envs.close()
     n = args.test_episodes
-    success, start, end = np.concatenate(success)[:n], np.concatenate(start)[:n], np.concatenate(end)[:n]
-    goal, gripper = np.concatenate(goal)[:n], np.concatenate(gripper)[:n]  # gripper: (n, T+1, 3)
+    return {k: np.concatenate([e[k] for e in parts])[:n] for k in ("obs", "ag", "g")}, np.concatenate(success)[:n]
+
+
+def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
+    """Test episodes, their success split by push distance and by the gripper's start distance to the
+    object, and what the failures did (FetchPush's observation)."""
+    episodes, success = test_episodes(module, run_args, actor, obs_norm, goal_norm, args)
+    n = len(success)
+    start, end, goal = episodes["ag"][:, 0], episodes["ag"][:, -1], episodes["g"][:, 0]
+    gripper = episodes["obs"][:, :, :3]  # grip_pos: obs[:3], (n, T+1, 3)
     push = np.linalg.norm(goal - start, axis=-1)
     reach = np.linalg.norm(gripper[:, 0] - start, axis=-1)
     closest = np.linalg.norm(gripper - start[:, None], axis=-1).min(1)
@@ -126,6 +161,29 @@ def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
             "gripper_travel_median": float(np.median(np.linalg.norm(gripper[fail, -1] - gripper[fail, 0], axis=-1))),
         }
     report["successes_closest_gripper_to_object_median"] = float(np.median(closest[~fail])) if (~fail).any() else None
+    return report
+
+
+def distance_report(env, ag, g):
+    """Episodes' achieved goals ag (n, T+1, dim) against their desired goal g (n, dim), per distance of
+    `goal_distances`: at the start, at the end, at the closest step; the share of episodes that end
+    nearer than they started, and that end within the task's threshold."""
+    out = {}
+    for name, (d, threshold) in goal_distances(env, ag, np.broadcast_to(g[:, None], ag.shape)).items():
+        out[name] = {"threshold": float(threshold), "start": quantiles(torch.as_tensor(d[:, 0])),
+                     "end": quantiles(torch.as_tensor(d[:, -1])), "closest": quantiles(torch.as_tensor(d.min(1))),
+                     "ends_nearer_than_start": float((d[:, -1] < d[:, 0]).mean()),
+                     "ends_within_threshold": float((d[:, -1] < threshold).mean())}
+    return out
+
+
+def test_distances(env, module, run_args, actor, obs_norm, goal_norm, args):
+    """Test episodes of the policy and of zero actions on the same test goals, by goal distance."""
+    report = {}
+    for name, zero in (("policy", False), ("zero_action", True)):
+        episodes, success = test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero)
+        report[name] = {"n": len(success), "success_rate": float(success.mean()),
+                        **distance_report(env, episodes["ag"], episodes["g"][:, 0])}
     return report
 
 
@@ -165,7 +223,7 @@ def diagnose(ckpt, args):
     space = env.observation_space
     obs_dim, goal_dim = space["observation"].shape[0], space["desired_goal"].shape[0]
     act_dim = env.action_space.shape[0]
-    env.close()
+    fetch_object = object_task(run_args["env_id"])
     module = {"gcqs": gcqs, "ddpg_her": ddpg_her, "wgcsl": wgcsl}[script]
     if script == "gcqs":
         buffer = gcqs.ReplayBuffer(run_args["buffer_size"], T, obs_dim, goal_dim, act_dim, run_args["subgoal_merge_tol"])
@@ -184,12 +242,20 @@ def diagnose(ckpt, args):
     data = buffer.episodes()
     ag = data["ag"]
     moved = np.abs(ag[:, -1] - ag[:, 0]).max(-1) > args.moved_tol
-    report = {"script": script, "epoch": ckpt["epoch"], "episodes_stored": int(len(ag)),
-              "success_rate": ckpt.get("success_rate"),
-              "object_moved": {"all": float(moved.mean()), "first_1000": float(moved[:1000].mean()),
-                               "last_1000": float(moved[-1000:].mean())}}
-    if args.test_episodes > 0:
-        report["test_episodes"] = test_breakdown(module, run_args, actor, obs_norm, goal_norm, args)
+    report = {"script": script, "env_id": run_args["env_id"], "epoch": ckpt["epoch"], "episodes_stored": int(len(ag)),
+              "success_rate": ckpt.get("success_rate")}
+    if fetch_object:
+        report["object_moved"] = {"all": float(moved.mean()), "first_1000": float(moved[:1000].mean()),
+                                  "last_1000": float(moved[-1000:].mean())}
+        if args.test_episodes > 0:
+            report["test_episodes"] = test_breakdown(module, run_args, actor, obs_norm, goal_norm, args)
+    else:  # how far the stored episodes' achieved goal travels, first and last 1000 episodes
+        report["achieved_goal_travel"] = {
+            part: {name: quantiles(torch.as_tensor(d)) for name, (d, _) in goal_distances(env, e[:, -1], e[:, 0]).items()}
+            for part, e in (("first_1000", ag[:1000]), ("last_1000", ag[-1000:]))}
+        if args.test_episodes > 0:
+            report["test_episodes"] = test_distances(env, module, run_args, actor, obs_norm, goal_norm, args)
+    env.close()
 
     if script == "wgcsl":
         return report | diagnose_wgcsl(data, actor, critic, obs_norm, goal_norm, compute_reward, run_args, ckpt, args, rng)
@@ -199,13 +265,15 @@ def diagnose(ckpt, args):
     desired = torch.as_tensor(goal_norm.normalize(sample["desired_goal"]))
     report["buffer_abs_action"] = float(np.abs(sample["action"]).mean())
 
-    direction, masks = approach_mask(sample, moved, args.near)
+    if fetch_object:
+        direction, masks = approach_mask(sample, moved, args.near)
     if script != "gcqs":
-        x = torch.cat([obs, desired], -1)
-        a = torch.tanh(actor.net(x)).detach().requires_grad_(True)
-        (dq,) = torch.autograd.grad(critic(x, a).sum(), a)  # descent direction of -Q
-        report["toward_object_at_desired_goal"] = {"policy_action": along(a.detach(), direction, masks),
-                                                   "neg_q_descent": along(dq, direction, masks)}
+        if fetch_object:
+            x = torch.cat([obs, desired], -1)
+            a = torch.tanh(actor.net(x)).detach().requires_grad_(True)
+            (dq,) = torch.autograd.grad(critic(x, a).sum(), a)  # descent direction of -Q
+            report["toward_object_at_desired_goal"] = {"policy_action": along(a.detach(), direction, masks),
+                                                       "neg_q_descent": along(dq, direction, masks)}
         for name, g in (("relabelled_goal", goal), ("desired_goal", desired)):
             x = torch.cat([obs, g], -1)
             pre = actor.net(x).detach().requires_grad_(True)
@@ -222,9 +290,13 @@ def diagnose(ckpt, args):
     actor_target = gcqs.Actor(obs_dim, goal_dim, act_dim, run_args["hidden_dim"])
     actor_target.load_state_dict(ckpt["actor_target"])
     for name, g in (("relabelled_goal", goal), ("desired_goal", desired)):
+        x = torch.cat([obs, g], -1)
         with torch.no_grad():
-            mu, log_std = actor(torch.cat([obs, g], -1))
-        report[name] = {"log_std": quantiles(log_std), "abs_action": quantiles(torch.tanh(mu).abs())}
+            mu, log_std = actor(x)
+            q_mean, q_zero = critic(x, torch.tanh(mu)).min(0).values, critic(x, torch.zeros_like(mu)).min(0).values
+        report[name] = {"log_std": quantiles(log_std), "abs_action": quantiles(torch.tanh(mu).abs()),
+                        # the critic's view of the test action tanh(mu) and of the zero action
+                        "q_at_mean_action": quantiles(q_mean), "q_at_zero_action": quantiles(q_zero)}
 
     # step 2 (Eq. 15) at the desired goal, as gcqs.update computes it, split into its two terms
     # a `--step2-raw-goals` run's step 2 sees the un-normalised g and subgoals (the public code's inputs)
@@ -273,6 +345,8 @@ def diagnose(ckpt, args):
         "prior_components_per_sample": len(row_sample) / args.batch_size,
     }
 
+    if not fetch_object:
+        return report
     # which way each force of step 2 pulls mu along gripper -> object, averaged over noise draws
     row_weight = row_log_weight.exp()  # count / K, sums to 1 per sample
     prior_action = torch.zeros_like(mu).index_add_(0, row_sample, torch.tanh(prior_mu) * row_weight[:, None])

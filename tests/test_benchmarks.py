@@ -355,3 +355,39 @@ def test_diagnose_takes_the_kl_with_the_runs_floors():
     torch.testing.assert_close(bare, gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, row_sample,
                                                       row_log_weight))
     assert (bare > kl + 1.0).all()
+
+
+def test_diagnose_goal_distances_in_the_tasks_own_measure():
+    """HandReach: one norm over the five fingertips; BlockRotateZ: position ignored, rotation about z in radians."""
+    d = load_diagnose()
+    reach = d.gcqs.make_env("HandReach-v3")()
+    a = np.zeros((2, 15))
+    b = a.copy()
+    b[0, :3] = [0.003, 0.004, 0.0]  # one fingertip 5 mm off
+    out = d.goal_distances(reach, a, b)
+    np.testing.assert_allclose(out["distance"][0], [0.005, 0.0], atol=1e-9)
+    assert out["distance"][1] == pytest.approx(0.01)
+    reach.close()
+    block = d.gcqs.make_env("HandManipulateBlockRotateZ-v1")()
+    half = 0.25  # quaternion of a 0.5 rad turn about z: (cos 0.25, 0, 0, sin 0.25)
+    g_a = np.array([[1.0, 0.9, 0.2, 1, 0, 0, 0]])
+    g_b = np.array([[1.1, 0.9, 0.2, math.cos(half), 0, 0, math.sin(half)]])
+    out = d.goal_distances(block, g_a, g_b)
+    assert out["position"][0][0] == 0.0  # RotateZ ignores the position
+    assert out["rotation"][0][0] == pytest.approx(0.5, abs=1e-6)
+    assert out["rotation"][1] == pytest.approx(0.1)
+    block.close()
+
+
+def test_diagnose_distance_report_start_end_closest():
+    """Hand-built achieved goals: the start, end and closest distances and the two shares."""
+    d = load_diagnose()
+    env = SimpleNamespace(unwrapped=SimpleNamespace(distance_threshold=0.01))
+    g = np.zeros((2, 1))
+    ag = np.array([[[0.05], [0.005], [0.02]],    # starts 5 cm away, passes 5 mm, ends 2 cm: nearer, not within
+                   [[0.01], [0.03], [0.008]]])   # starts 1 cm, ends 8 mm: nearer and within
+    out = d.distance_report(env, ag, g)["distance"]
+    assert out["threshold"] == 0.01
+    assert out["start"]["mean"] == pytest.approx(0.03) and out["end"]["mean"] == pytest.approx(0.014)
+    assert out["closest"]["mean"] == pytest.approx(0.0065)
+    assert out["ends_nearer_than_start"] == 1.0 and out["ends_within_threshold"] == 0.5
