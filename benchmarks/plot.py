@@ -1059,15 +1059,29 @@ def seed_pairs(gcqs, ddpg, thr, kind):
     return sum((x < y) if ahead else (y < x) for x in a for y in b), len(a) * len(b)
 
 
+def stuck_behind(gcqs, ddpg, kind):
+    """The name of the script the verdict puts behind when every one of its seed-mean seeds stays at the
+    zero-action level (`task_summary`'s `stuck`), else None: then its seeds are not late but not learning,
+    and a count of seed pairs would hide it."""
+    if kind not in ("ahead", "behind", "ahead only", "behind only"):
+        return None
+    name, summary = ("DDPG+HER", ddpg) if kind.startswith("ahead") else ("GCQS", gcqs)
+    seeds = [summary["seeds"][s] for s in summary.get("mean_seeds", [])]
+    return name if seeds and all(seed.get("stuck") for seed in seeds) else None
+
+
 def task_verdict(gcqs, ddpg):
     """One line: gcqs ahead of, level with or behind ddpg_her, by the seed-mean episodes to the highest of
     TASK_THRESHOLDS that either reaches (a threshold only one reaches puts that one ahead), then each seed's
     episodes to it and in how many seed pairs the one ahead is sooner: two seed means apart can hide seeds
-    that are not."""
+    that are not. A script behind that never leaves the zero-action level is said to, in place of the pairs."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
     line = _task_verdict(kind, thr, a, b, gcqs, ddpg)
     pairs = seed_pairs(gcqs, ddpg, thr, kind)
-    if pairs:
+    stuck = stuck_behind(gcqs, ddpg, kind)
+    if stuck:
+        line += f"; {stuck} stays at the zero-action level on every seed"
+    elif pairs:
         per_seed = {name: ", ".join("-" if x is None else str(x) for x in seed_episodes(s, thr))
                     for name, s in (("GCQS", gcqs), ("DDPG+HER", ddpg))}
         leader = "GCQS" if kind.startswith("ahead") else "DDPG+HER"
@@ -1098,11 +1112,14 @@ def _task_verdict(kind, thr, a, b, gcqs, ddpg):
 
 def short_verdict(gcqs, ddpg):
     """task_verdict in a table cell: "GCQS ahead, 3k fewer episodes to 0.9 (1.23x), sooner in 24 of 25
-    seed pairs" and the like."""
+    seed pairs", "GCQS behind, DDPG+HER 0.45 at 15k, GCQS not; GCQS at the zero-action level" and the like."""
     kind, thr, a, b = verdict_facts(gcqs, ddpg)
     cell = _short_verdict(kind, thr, a, b)
     pairs = seed_pairs(gcqs, ddpg, thr, kind)
-    if pairs:
+    stuck = stuck_behind(gcqs, ddpg, kind)
+    if stuck:
+        cell += f"; {stuck} at the zero-action level"
+    elif pairs:
         cell += f", sooner in {pairs[0]} of {pairs[1]} seed pairs"
     return cell
 

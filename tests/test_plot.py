@@ -614,6 +614,31 @@ def test_verdict_counts_the_seed_pairs_behind_a_seed_mean_gap():
     assert plot.seed_pairs(never, never, 0.9, "ahead") == (0, 1)
 
 
+def test_verdict_names_a_script_behind_at_the_zero_action_level():
+    """GCQS at 0.00 on its one seed against DDPG+HER seeds at 0.5 and 0.3: the verdict says GCQS does not
+    learn, not that the seeds are level in 1 of 2 pairs; one seed above the level gives the pairs back."""
+    def summary(curves, stuck):
+        success = np.array(curves)
+        episodes = np.arange(1, success.shape[1] + 1) * 1000
+        seeds = {s + 1: {"reached": {t: plot.episodes_to(success[s:s + 1], episodes, t) for t in plot.TASK_THRESHOLDS},
+                         "stuck": flag} for s, flag in enumerate(stuck)}
+        return {"curve": (episodes, success.mean(0)), "final": float(success.mean(0)[-1]),
+                "reached": {t: plot.episodes_to(success, episodes, t) for t in plot.TASK_THRESHOLDS},
+                "seeds": seeds, "mean_seeds": sorted(seeds)}
+
+    gcqs = summary([[0.0, 0.0, 0.0]], [True])
+    ddpg = summary([[0.1, 0.6, 0.6], [0.1, 0.2, 0.4]], [False, False])  # mean 0.5 at 3k
+    assert plot.seed_pairs(gcqs, ddpg, 0.45, "behind only") == (1, 2)
+    assert plot.stuck_behind(gcqs, ddpg, "behind only") == "GCQS"
+    assert plot.short_verdict(gcqs, ddpg) == "GCQS behind, DDPG+HER 0.45 at 3k, GCQS not; GCQS at the zero-action level"
+    assert plot.task_verdict(gcqs, ddpg).endswith("; GCQS stays at the zero-action level on every seed")
+    assert plot.stuck_behind(ddpg, gcqs, "ahead only") == "DDPG+HER"  # the same with the names swapped
+    moving = summary([[0.0, 0.0, 0.0], [0.0, 0.1, 0.2]], [True, False])  # one seed leaves the level
+    assert plot.stuck_behind(moving, ddpg, "behind only") is None
+    assert plot.short_verdict(moving, ddpg).endswith("sooner in 2 of 4 seed pairs")
+    assert plot.stuck_behind(gcqs, gcqs, "level") is None
+
+
 def test_tasks_fetchpush_panel_takes_the_default_reading(tmp_path):
     root = tmp_path / "results"
     push = root / "fetchpush" / "blocks1"
