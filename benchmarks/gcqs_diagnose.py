@@ -116,7 +116,7 @@ def goal_distances(env, goal_a, goal_b):
     return {"distance": (np.linalg.norm(goal_a - goal_b, axis=-1), task.distance_threshold)}
 
 
-def test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero=False):
+def run_test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero=False):
     """`args.test_episodes` deterministic test episodes (`module.rollout` without exploration) on the
     scripts' test stream, or with `zero` the same test goals under zero actions. Returns the episodes
     concatenated (obs, ag, g: (n, T+1 or T, dim)) and success (n,)."""
@@ -140,7 +140,7 @@ def test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero=False
 def test_breakdown(module, run_args, actor, obs_norm, goal_norm, args):
     """Test episodes, their success split by push distance and by the gripper's start distance to the
     object, and what the failures did (FetchPush's observation)."""
-    episodes, success = test_episodes(module, run_args, actor, obs_norm, goal_norm, args)
+    episodes, success = run_test_episodes(module, run_args, actor, obs_norm, goal_norm, args)
     n = len(success)
     start, end, goal = episodes["ag"][:, 0], episodes["ag"][:, -1], episodes["g"][:, 0]
     gripper = episodes["obs"][:, :, :3]  # grip_pos: obs[:3], (n, T+1, 3)
@@ -181,7 +181,7 @@ def test_distances(env, module, run_args, actor, obs_norm, goal_norm, args):
     """Test episodes of the policy and of zero actions on the same test goals, by goal distance."""
     report = {}
     for name, zero in (("policy", False), ("zero_action", True)):
-        episodes, success = test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero)
+        episodes, success = run_test_episodes(module, run_args, actor, obs_norm, goal_norm, args, zero)
         report[name] = {"n": len(success), "success_rate": float(success.mean()),
                         **distance_report(env, episodes["ag"], episodes["g"][:, 0])}
     return report

@@ -391,3 +391,21 @@ def test_diagnose_distance_report_start_end_closest():
     assert out["start"]["mean"] == pytest.approx(0.03) and out["end"]["mean"] == pytest.approx(0.014)
     assert out["closest"]["mean"] == pytest.approx(0.0065)
     assert out["ends_nearer_than_start"] == 1.0 and out["ends_within_threshold"] == 0.5
+
+
+def test_diagnose_zero_action_episodes_share_the_policys_test_goals():
+    """run_test_episodes: the zero-action episodes have the policy's test goals, and on FetchReach (position
+    deltas) the zero action leaves the gripper where it starts."""
+    from dataclasses import asdict
+    d = load_diagnose()
+    run_args = asdict(d.gcqs.Args(env_id="FetchReach-v4", seed=3))
+    obs_norm, goal_norm = d.gcqs.Normalizer(10), d.gcqs.Normalizer(3)
+    torch.manual_seed(0)
+    actor = d.gcqs.Actor(10, 3, 4, run_args["hidden_dim"])  # untrained: its mean actions are not 0
+    args = SimpleNamespace(test_episodes=20, seed=0)
+    moved, _ = d.run_test_episodes(d.gcqs, run_args, actor, obs_norm, goal_norm, args)
+    still, success = d.run_test_episodes(d.gcqs, run_args, actor, obs_norm, goal_norm, args, zero=True)
+    np.testing.assert_array_equal(moved["g"], still["g"])
+    assert still["ag"].shape == (20, 51, 3) and success.shape == (20,)
+    assert np.abs(still["ag"] - still["ag"][:, :1]).max() < 0.01  # the gripper holds its start (sags 7 mm)
+    assert np.abs(moved["ag"] - moved["ag"][:, :1]).max() > 0.03
