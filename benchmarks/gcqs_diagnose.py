@@ -7,7 +7,9 @@ from its own replay buffer the way training draws it, reports:
 - for gcqs, the two forces on mu in Algorithm 1's step 2 (Eq. 15) at the desired goal, per sample
   and action dimension: the gradient of beta * KL (to the subgoal prior of Eq. 14) and of -Q; and
   how far mu(s, g) sits from the prior's components, in units of the prior's sigma (the KL and the
-  sigma as the run's update took them, with its `--prior-eps` and `--prior-min-log-std`);
+  sigma as the run's update took them, with its `--prior-eps` and `--prior-min-log-std`); the share of
+  samples whose prior density is under `--prior-eps` (there the KL reads log pi(u) - log eps, and its
+  descent widens sigma instead of pulling mu), and the signed mean gradient of each term on log-std;
 - for ddpg_her, the gradient of -Q and of the action-L2 term on the actor's output;
 - for wgcsl, |pi(s, g)| at relabelled and at desired goals, and on a policy minibatch (every goal relabelled, as training draws it): the advantage,
   the weight and the share above the BAW percentile, split by whether the object moves between t
@@ -36,6 +38,7 @@ python benchmarks/gcqs_diagnose.py runs/FetchPush-v4__gcqs__1__.../checkpoint.pt
 python benchmarks/gcqs_diagnose.py runs/HandReach-v3__gcqs__1__.../checkpoint.pt --test-episodes 100
 """
 import json
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +88,15 @@ def step2_kl(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight
     return kl, prior_log_std
 
 
+def prior_under_eps(u, prior_mu, prior_log_std, row_sample, row_log_weight, run_args):
+    """The prior's exact log density at u (floored log-std as the KL takes it), and where it is under the run's
+    `--prior-eps`: there log(p + eps) ~ log eps, the KL is log pi(u) - log eps, and its descent widens sigma."""
+    eps = run_args.get("prior_eps", 0.0)
+    with torch.no_grad():
+        log_prior = gcqs.prior_log_prob(u, prior_mu, prior_log_std, row_sample, row_log_weight)
+    return log_prior, (log_prior < math.log(eps)) if eps > 0 else torch.zeros_like(log_prior, dtype=torch.bool)
+
+
 def quantiles(x):
     x = x.detach().flatten().float()
     return {"mean": x.mean().item(), "median": x.median().item(), "p10": x.quantile(0.1).item(),
@@ -111,8 +123,11 @@ def goal_distances(env, goal_a, goal_b):
     five fingertips). Each name comes with the threshold below which the task counts success."""
     task = env.unwrapped
     if hasattr(task, "_goal_distance"):  # HandManipulate*: (pos, quat) goals
-        position, rotation = task._goal_distance(goal_a, goal_b)
-        return {"position": (position, task.distance_threshold), "rotation": (rotation, task.rotation_threshold)}
+        # its quaternion product takes (n, 4) at most: flatten the leading dimensions and restore them after
+        lead, dim = goal_a.shape[:-1], goal_a.shape[-1]
+        position, rotation = task._goal_distance(np.reshape(goal_a, (-1, dim)), np.reshape(goal_b, (-1, dim)))
+        return {"position": (np.reshape(position, lead), task.distance_threshold),
+                "rotation": (np.reshape(rotation, lead), task.rotation_threshold)}
     return {"distance": (np.linalg.norm(goal_a - goal_b, axis=-1), task.distance_threshold)}
 
 
@@ -324,6 +339,10 @@ def diagnose(ckpt, args):
     g_kl_mu, g_kl_std = torch.autograd.grad((beta * kl).sum(), [mu, log_std], retain_graph=True)
     g_q_mu, g_q_std = torch.autograd.grad((-q).sum(), [mu, log_std])
     distance = ((mu.detach()[row_sample] - prior_mu) / prior_log_std.exp()).abs()
+    # where the prior's density p is under --prior-eps, log(p + eps) ~ log eps: the KL is log pi(u) - log eps,
+    # whose descent widens sigma by one unit of log-std per dimension and step (and no longer pulls mu)
+    log_prior, under_eps = prior_under_eps(u, prior_mu, prior_log_std, row_sample, row_log_weight, run_args)
+    under_eps &= has_prior
     report["step2_desired_goal"] = {
         "beta": beta,
         "raw_goals": raw,
@@ -333,6 +352,11 @@ def diagnose(ckpt, args):
         "grad_neg_q_wrt_mu": quantiles(g_q_mu.abs()),
         "grad_beta_kl_wrt_log_std": quantiles(g_kl_std.abs()),
         "grad_neg_q_wrt_log_std": quantiles(g_q_std.abs()),
+        # signed means per sample and dimension: < 0 means the step's descent raises log-std (widens sigma)
+        "mean_grad_beta_kl_wrt_log_std": g_kl_std.mean().item(),
+        "mean_grad_neg_q_wrt_log_std": g_q_std.mean().item(),
+        "log_prior_density": quantiles(log_prior[has_prior]),
+        "share_prior_density_under_eps": under_eps.float().mean().item(),
         # the same, summed over the batch as one optimiser step sees it (noise averages out here)
         "batch_grad_beta_kl_wrt_mu": g_kl_mu.sum(0).abs().mean().item(),
         "batch_grad_neg_q_wrt_mu": g_q_mu.sum(0).abs().mean().item(),

@@ -349,6 +349,12 @@ def test_diagnose_takes_the_kl_with_the_runs_floors():
     torch.testing.assert_close(kl, expected)
     log_pi = gcqs.gaussian_log_prob(u, mu, log_std)
     assert kl[1] <= log_pi[1] - math.log(1e-16) + 1e-4
+    # sample 1's one component sits 4 / e^-0.5 = 6.6 sigma off in each of 4 dims: log p near -98, under log eps = -36.8
+    log_prior, under = d.prior_under_eps(u, prior_mu, used, row_sample, row_log_weight, floors)
+    one = torch.distributions.Normal(torch.tensor(4.0), math.exp(-0.5)).log_prob(u[1]).sum()
+    torch.testing.assert_close(log_prior[1], one)
+    assert under.tolist() == [False, True] and log_prior[0] > math.log(1e-16)
+    assert not d.prior_under_eps(u, prior_mu, used, row_sample, row_log_weight, {"prior_eps": 0.0})[1].any()
     # a run from before the flags: neither floor, the exact log density (far larger here)
     bare, used = d.step2_kl(u, mu, log_std, prior_mu, prior_log_std, row_sample, row_log_weight, {})
     assert torch.equal(used, prior_log_std)
@@ -376,6 +382,11 @@ def test_diagnose_goal_distances_in_the_tasks_own_measure():
     assert out["position"][0][0] == 0.0  # RotateZ ignores the position
     assert out["rotation"][0][0] == pytest.approx(0.5, abs=1e-6)
     assert out["rotation"][1] == pytest.approx(0.1)
+    # episodes (n, T+1, 7) against their goal: the library's quaternion product takes (n, 4) at most
+    ag = np.stack([g_a, g_b, g_a], 1).repeat(2, 0)  # (2, 3, 7)
+    out = d.goal_distances(block, ag, np.broadcast_to(g_b[:, None], ag.shape))
+    np.testing.assert_allclose(out["rotation"][0], [[0.5, 0.0, 0.5]] * 2, atol=1e-6)
+    assert out["position"][0].shape == (2, 3)
     block.close()
 
 

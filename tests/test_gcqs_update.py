@@ -292,6 +292,35 @@ def test_kl_estimate_with_prior_eps_is_log_of_density_plus_eps_and_bounded():
             assert (u_leaf.grad.abs() > 1e3).all()  # the exact prior's pull: 1 / sigma^2 = e^10 per dim
 
 
+@pytest.mark.parametrize("act_dim, saturated", [(4, False), (20, True)])
+def test_kl_with_prior_eps_rewards_a_wider_policy_once_the_prior_density_is_under_eps(act_dim, saturated):
+    """The same prior, 2 sigma off the policy's mean in every dimension at the floor's sigma e^-0.5: at
+    u = mu + sigma z, log p = A (0.5 - 0.919) - |z - 2|^2 / 2, about -12 in 4 action dims (Fetch) and -58 in 20
+    (the Hand tasks), against log 1e-16 = -36.8. Under eps the KL is log pi(u) - log eps: the prior no longer
+    pulls mu, and the gradient on the policy's log-std is -1 in every dimension whatever z, so descent widens
+    sigma each step with no bound but the log-std clamp."""
+    B, eps = 256, 1e-16
+    torch.manual_seed(4)
+    mu = torch.zeros(B, act_dim, requires_grad=True)
+    log_std = torch.full((B, act_dim), -0.5, requires_grad=True)
+    u = mu + log_std.exp() * torch.randn(B, act_dim)
+    prior_mu, prior_log_std = torch.full((B, act_dim), 2.0 * math.exp(-0.5)), torch.full((B, act_dim), -0.5)
+    rows, log_w = torch.arange(B), torch.zeros(B)
+    log_p = gcqs.prior_log_prob(u, prior_mu, prior_log_std, rows, log_w).detach()
+    kl = gcqs.kl_estimate(u, mu, log_std, prior_mu, prior_log_std, rows, log_w, eps=eps)
+    grad_mu, grad_log_std = torch.autograd.grad(kl.sum(), [mu, log_std])
+    under = log_p < math.log(eps) - 3  # where eps outweighs p by e^3 and more
+    if saturated:
+        assert under.float().mean() > 0.9
+        log_pi = gcqs.gaussian_log_prob(u, mu, log_std).detach()
+        torch.testing.assert_close(kl.detach()[under], log_pi[under] - math.log(eps), rtol=0, atol=0.06)
+        assert grad_mu[under].abs().max() < 0.2  # no pull toward the prior left (e^-3 of it at most)
+        torch.testing.assert_close(grad_log_std[under], torch.full_like(grad_log_std[under], -1.0), rtol=0, atol=0.2)
+    else:  # the prior holds: descent pulls mu toward it by (mu_j - u) / sigma_j^2, 2 / sigma_j = 3.3 on average
+        assert (log_p > math.log(eps) + 3).all()
+        assert -grad_mu.mean() == pytest.approx(2.0 / math.exp(-0.5), rel=0.1)
+
+
 def test_twin_critic_one_pass_equals_separate_heads():
     torch.manual_seed(2)
     critic = gcqs.Critic(10, 3, 4, hidden_dim=32)
