@@ -101,7 +101,9 @@ class Args:
     """weight of the KL to the subgoal prior, Eq. (15) (0: no subgoals, a flat policy)"""
     prior_eps: float = 1e-16
     """KL of Eq. (15) against log(p + eps), p the prior's density, as the public code (0: the exact log p).
-    Bounds the KL by log pi(u) - log eps; without it `--subgoals future` reached 1e14 on FetchPush."""
+    Bounds the KL by log pi(u) - log eps; without it `--subgoals future` reached 1e14 on FetchPush.
+    Where p < eps the KL only widens sigma: on HandManipulateBlockRotateZ (20 joints) all samples by epoch 8.
+    A negative epoch-mean `kl` in progress.csv is the sign (docs/results-tasks.md)."""
     prior_min_log_std: Optional[float] = -0.5
     """floor on the log-std of the prior's components, Eq. (14) (None: the target actor's own, no floor).
     Bounds the KL's pull on mu, beta |mu - mu_j| / sigma_j^2; without it FetchPush stalled on 4 seeds of 5.
