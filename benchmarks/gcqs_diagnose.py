@@ -340,7 +340,7 @@ def diagnose(ckpt, args):
     g_q_mu, g_q_std = torch.autograd.grad((-q).sum(), [mu, log_std])
     distance = ((mu.detach()[row_sample] - prior_mu) / prior_log_std.exp()).abs()
     # where the prior's density p is under --prior-eps, log(p + eps) ~ log eps: the KL is log pi(u) - log eps,
-    # whose descent widens sigma by one unit of log-std per dimension and step (and no longer pulls mu)
+    # whose gradient is -1 on each dimension's log-std (descent widens sigma) and 0 on mu
     log_prior, under_eps = prior_under_eps(u, prior_mu, prior_log_std, row_sample, row_log_weight, run_args)
     under_eps &= has_prior
     report["step2_desired_goal"] = {
